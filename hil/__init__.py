@@ -1,0 +1,1 @@
+"""hil: the drive interface - CiA 402 drive emulators, the CANopen master, buses and replay."""

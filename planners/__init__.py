@@ -1,0 +1,1 @@
+"""planners: deciding motion - identification, the time-optimal OCP, TOPP-RA, policies, RL."""

@@ -1,0 +1,19 @@
+import numpy as np
+import pytest
+
+from waiter_env.scenario import load_scenario
+
+
+@pytest.fixture(scope="session")
+def scenario():
+    return load_scenario()
+
+
+@pytest.fixture(scope="session")
+def model(scenario):
+    return scenario.robot_model()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261214)

@@ -1,0 +1,103 @@
+"""The plant's physics: cups slide at atan(mu), rest still on a level tray, and runs repeat exactly."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from waiter_env.plant import MeasurementNoise, Plant, PlantConfig, default_start
+
+
+def hold_torque(model, plant, q_ref, qd_ref=np.zeros(6), omega_rad_s=100.0):
+    """Inverse-dynamics feed-forward (gravity and friction) plus a critically damped joint PD.
+
+    The PD gains scale with each joint's inertia (explicit damping must satisfy
+    kd dt / M_ii < 2, and the wrist's M_ii is 1e-2 kg m^2). The friction feed-forward matters:
+    without it a slowly moving joint sticks until the PD error beats its Coulomb torque, and the
+    stick-slip that follows jolts the cups."""
+    import pinocchio as pin
+    q, qd = plant.q, plant.qd
+    m_ii = np.diag(pin.crba(model.model, model.data, q))
+    kp, kd = m_ii * omega_rad_s**2, 2.0 * m_ii * omega_rad_s
+    return model.inverse_dynamics(q_ref, qd_ref, np.zeros(6)) + kp * (q_ref - q) + kd * (qd_ref - qd)
+
+
+def tilted_pose(model, q_start, axis_E, angle_rad):
+    """The start pose with the tray turned by angle about axis_E (in E), the wrist centre fixed."""
+    R_level, _ = model.tray_pose(q_start)
+    R = R_level @ Rotation.from_rotvec(np.asarray(axis_E) / np.linalg.norm(axis_E) * angle_rad).as_matrix()
+    return np.concatenate([q_start[:3], model.wrist_angles(q_start[:3], R, near=q_start[3:])])
+
+
+@pytest.mark.parametrize("axis_E", [[0.0, 1.0, 0.0], [1.0, -1.0, 0.0]], ids=["tray-axis", "diagonal"])
+def test_cups_start_to_slide_at_atan_mu(scenario, model, axis_E):
+    """Tilt the still tray slowly (2 deg/s from 15 deg); each cup slides within 1 deg of atan(mu)."""
+    mu = scenario.cups.mu
+    q_start = default_start(scenario)
+    rate, first = np.radians(2.0), np.radians(15.0)
+    plant = Plant(scenario, q0=tilted_pose(model, q_start, axis_E, first))
+    onset = np.full(4, np.nan)
+    start_E = plant.cup_positions_E()
+    try:
+        while plant.t_s < 4.5 and np.isnan(onset).any():
+            angle = first + rate * plant.t_s
+            q_ref = tilted_pose(model, q_start, axis_E, angle)
+            qd_ref = (tilted_pose(model, q_start, axis_E, angle + 1e-6) - q_ref) / 1e-6 * rate
+            plant.step(hold_torque(model, plant, q_ref, qd_ref))
+            if plant.steps % 25 == 0:
+                moved = np.linalg.norm(plant.cup_positions_E() - start_E, axis=1)
+                onset[np.isnan(onset) & (moved > 5e-4)] = angle
+    finally:
+        plant.close()
+    assert not np.isnan(onset).any(), "some cup never slid"
+    assert np.all(np.abs(np.degrees(onset) - np.degrees(np.arctan(mu))) < 1.0), np.degrees(onset)
+
+
+def test_cups_stay_put_on_a_level_tray_held_still(scenario, model):
+    with Plant(scenario) as plant:
+        q_ref = plant.q
+        while plant.t_s < 2.0:
+            plant.step(hold_torque(model, plant, q_ref))
+        assert plant.cup_slip_m().max() < 1e-4
+
+
+def run_torques(plant, seed, taus):
+    plant.reset(seed=seed)
+    for tau in taus:
+        plant.step(tau)
+    return np.concatenate([plant.q, plant.qd, plant.cup_positions_E().ravel(), plant.measured_q(),
+                           plant.measured_tau()])
+
+
+def test_same_seed_same_torques_bit_identical(scenario, model, rng):
+    config = PlantConfig(noise=MeasurementNoise(q_std_rad=1e-5))
+    with Plant(scenario, config) as plant:
+        q0 = plant.q
+        g = model.gravity_torque(q0)
+        taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(2500)]
+        first = run_torques(plant, 7, taus)
+        second = run_torques(plant, 7, taus)
+        moved = np.abs(plant.q - q0).max()
+    assert moved > 1e-3  # the torques really moved the arm
+    assert np.array_equal(first, second)
+
+
+def test_torques_saturate_at_table_3(scenario):
+    with Plant(scenario, PlantConfig(with_cups=False)) as plant:
+        plant.step(np.full(6, 1e5))
+        assert np.array_equal(plant.tau_applied_nm, scenario.limits.tau_max_nm)
+        assert plant.saturated.all()
+
+
+def test_coulomb_friction_holds_and_then_yields(scenario, model):
+    """Joint 6 at rest stays below its Coulomb torque and accelerates at (tau - tau_c)/J above it."""
+    fc = scenario.friction.coulomb_nm[5]
+    q0 = default_start(scenario)
+    results = []
+    for extra in (0.5 * fc, 1.5 * fc):
+        with Plant(scenario, PlantConfig(with_cups=False), q0=q0) as plant:
+            for _ in range(250):
+                tau = model.gravity_torque(plant.q) + 5000.0 * (q0 - plant.q) - 300.0 * plant.qd
+                tau[5] = model.gravity_torque(plant.q)[5] + extra
+                plant.step(tau)
+            results.append(plant.qd[5])
+    assert abs(results[0]) < 2e-3
+    assert results[1] > 0.5

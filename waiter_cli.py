@@ -1,0 +1,76 @@
+"""The `waiter` command line: the one place where waiter_env, planners and hil meet.
+
+Each package contributes its subcommands through ``register(subparsers)`` in its ``cli``
+module. Exit codes: 0 success, 1 a failed check, 2 bad input. Errors are one line; ``--debug``
+shows the traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+
+COMMAND_MODULES = ("waiter_env.cli", "planners.cli", "hil.cli")
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="waiter", description="Time-optimal waiter motion: identify, plan, run, replay over CAN.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  waiter demo --quick\n  waiter plan --out logs/plan\n  waiter run logs/plan/plan.npz --out logs/run")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    demo = sub.add_parser("demo", help="the whole paper end to end on the default scenario",
+                          description="Run the paper's pipeline on the embedded default scenario.",
+                          epilog="example: waiter demo")
+    demo.add_argument("--seconds", type=float, default=2.0, help=argparse.SUPPRESS)
+    demo.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    demo.add_argument("--gui", action="store_true", help=argparse.SUPPRESS)
+    demo.add_argument("--scenario", default=None, help="scenario TOML (default: the paper's)")
+    demo.set_defaults(func=cmd_demo)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def cmd_demo(args) -> int:
+    """Until identification, planning and HIL land: hold the tray still and report the drift."""
+    from waiter_env.cli import cmd_hold
+    from waiter_env.scenario import PAPER_SCENARIO
+
+    args.scenario = args.scenario or str(PAPER_SCENARIO)
+    return cmd_hold(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from waiter_env.errors import WaiterError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except WaiterError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"waiter {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except FileNotFoundError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"waiter {args.command}: error: file not found: {exc.filename}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"waiter {args.command}: interrupted; no partial output was left behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
