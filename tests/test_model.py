@@ -109,3 +109,12 @@ def test_cup_specific_force_matches_finite_differences(model, rng):
     R, _ = model.tray_pose(q0)
     expected = (acc_I - model.model.gravity.linear) @ R
     assert np.allclose(model.cup_specific_forces(q0, qd, qdd), expected, atol=1e-4)
+
+
+def test_with_parameters_reproduces_the_regressor(model, rng):
+    pi = model.standard_parameters() * rng.uniform(0.5, 1.5, 72)
+    other = model.with_parameters(pi)
+    for q, qd, qdd in random_states(model, rng, 10):
+        assert np.allclose(other.inverse_dynamics(q, qd, qdd), model.regressor(q, qd, qdd) @ pi, atol=1e-9)
+    assert np.allclose(model.with_parameters(model.standard_parameters()).model.inertias[3].mass,
+                       model.model.inertias[3].mass)

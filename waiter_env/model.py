@@ -183,6 +183,27 @@ class RobotModel:
         bodies = [self.model.inertias[i].toDynamicParameters() for i in range(1, self.model.njoints)]
         return np.concatenate(bodies + [self.friction.parameters()])
 
+    def with_parameters(self, pi: np.ndarray) -> "RobotModel":
+        """A copy whose dynamics are those of the standard-parameter vector pi (72,).
+
+        ``pi`` is laid out as ``standard_parameters()``: 10 per body, then viscous, then Coulomb.
+        An identified model maps its base parameters to such a vector (identified.json's
+        ``standard_equivalent``); it need not be physically consistent, rnea only needs it linear.
+        """
+        pi = np.asarray(pi, float)
+        if pi.shape != (N_LINK_PARAMS * N_JOINTS + 2 * N_JOINTS,):
+            raise ValueError(f"expected {N_LINK_PARAMS * N_JOINTS + 2 * N_JOINTS} parameters, got {pi.shape}")
+        other = RobotModel.__new__(RobotModel)
+        other.__dict__.update(self.__dict__)
+        other.model = self.model.copy()
+        for i in range(N_JOINTS):
+            other.model.inertias[i + 1] = pin.Inertia.FromDynamicParameters(
+                pi[N_LINK_PARAMS * i:N_LINK_PARAMS * (i + 1)])
+        other.data = other.model.createData()
+        n = N_LINK_PARAMS * N_JOINTS
+        other.friction = JointFriction(pi[n:n + N_JOINTS].copy(), pi[n + N_JOINTS:].copy())
+        return other
+
     def cup_specific_forces(self, q, qd, qdd) -> np.ndarray:
         """Specific force a - g of each cup point in E, (n_cups, 3) m/s^2 (eq. 19).
 

@@ -1,0 +1,17 @@
+"""Subcommands of planners; each feature registers its own in its ``cli`` module."""
+from __future__ import annotations
+
+import importlib
+
+COMMAND_MODULES = ("planners.identification.cli", "planners.plan_cli", "planners.rl_cli")
+
+
+def register(sub) -> None:
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)

@@ -1,0 +1,154 @@
+"""The trajectory file shared by planners, control, env, hil and benchmarks (DESIGN.md).
+
+``NAME.npz`` holds the shooting nodes, the jerk input and the dense 400 us joint trajectory;
+``NAME.json`` the scenario, the solver's report and the constraint ratios. Both are written
+atomically. The state is x = (p, p_dot, p_ddot) with p = (s, q4, q5, q6), driven by the jerk
+u through the integrator chain of eq. (22), integrated here exactly (it is linear).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import write_json, write_npz
+from .errors import PlanFileError, UnreachableError
+from .model import RobotModel
+from .path import WristPath
+from .wrist_ik import elbow_cosine, ik_acceleration, ik_position, ik_velocity
+
+P_DIM = 4
+X_DIM = 3 * P_DIM
+ARRAY_SHAPES = {"t_nodes": ("n+1",), "x_nodes": ("n+1", X_DIM), "u": ("n", P_DIM), "t": ("m",),
+                "q": ("m", 6), "qd": ("m", 6), "qdd": ("m", 6), "tau_ff": ("m", 6)}
+
+
+def propagate(x: np.ndarray, u: np.ndarray, dt_s) -> np.ndarray:
+    """Exact solution of eq. (22) over dt_s with constant jerk u: x (..., 12), u (..., 4)."""
+    dt = np.asarray(dt_s, float)[..., None]
+    p, pd, pdd = x[..., :4], x[..., 4:8], x[..., 8:]
+    return np.concatenate([p + pd * dt + pdd * dt**2 / 2 + u * dt**3 / 6,
+                           pd + pdd * dt + u * dt**2 / 2,
+                           pdd + u * dt], axis=-1)
+
+
+def sample_chain(t_nodes: np.ndarray, x_nodes: np.ndarray, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """States (m, 12) at the times t, each from its interval's start node and jerk (exact)."""
+    k = np.clip(np.searchsorted(t_nodes, t, side="right") - 1, 0, len(u) - 1)
+    return propagate(x_nodes[k], u[k], t - t_nodes[k])
+
+
+def rollout(x0: np.ndarray, u: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """Node states (n+1, 12) from x0 and the jerks u (n, 4) held for dt_s (n,) each."""
+    x = [np.asarray(x0, float)]
+    for uk, dk in zip(u, np.broadcast_to(dt_s, (len(u),))):
+        x.append(propagate(x[-1], uk, dk))
+    return np.array(x)
+
+
+def joint_trajectory(model: RobotModel, path: WristPath, x: np.ndarray):
+    """Joint positions, velocities, accelerations (m, 6) for chain states x (m, 12).
+
+    q1..q3 follow from the analytic IK of r_W(s) (eq. 13, with eqs. 15-16 for the rates);
+    q4..q6 are the wrist entries of p.
+    """
+    s, sd, sdd = x[:, 0], x[:, 4], x[:, 8]
+    r, rd, rdd = path.kinematics(s, sd, sdd)
+    rT, rdT, rddT = r.T, rd.T, rdd.T
+    c3 = elbow_cosine(model.geometry, rT)
+    if np.any(np.abs(c3) > 1.0):
+        i = int(np.argmax(np.abs(c3)))
+        raise UnreachableError(f"the path leaves the workspace at s = {s[i]:.4f}: wrist centre "
+                               f"({r[i, 0]:.3f}, {r[i, 1]:.3f}, {r[i, 2]:.3f}) m is out of reach")
+    cfg = model.ik_config
+    q123 = ik_position(model.geometry, rT, cfg)
+    qd123 = ik_velocity(model.geometry, q123, rT, rdT, cfg)
+    qdd123 = ik_acceleration(model.geometry, q123, qd123, rT, rdT, rddT, cfg)
+    q = np.column_stack([*q123, x[:, 1:4]])
+    qd = np.column_stack([*qd123, x[:, 5:8]])
+    qdd = np.column_stack([*qdd123, x[:, 9:12]])
+    return q, qd, qdd
+
+
+@dataclass
+class Trajectory:
+    """A planned motion: nodes, jerk input and the dense joint trajectory on the plant's grid."""
+
+    t_nodes: np.ndarray
+    x_nodes: np.ndarray
+    u: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau_ff: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def t_e(self) -> float:
+        """Final time, s."""
+        return float(self.t_nodes[-1])
+
+    @classmethod
+    def from_nodes(cls, model: RobotModel, path: WristPath, t_nodes, x_nodes, u, dt_s: float,
+                   meta: dict | None = None) -> "Trajectory":
+        """Sample the chain on a dt_s grid from 0 to t_e and add q, qd, qdd and tau_ff (eq. 11)."""
+        t_nodes, x_nodes, u = (np.asarray(a, float) for a in (t_nodes, x_nodes, u))
+        m = int(np.floor(t_nodes[-1] / dt_s + 1e-9)) + 1
+        t = np.arange(m) * dt_s
+        if t[-1] < t_nodes[-1] - 1e-12:
+            t = np.append(t, t_nodes[-1])
+        x = sample_chain(t_nodes, x_nodes, u, t)
+        q, qd, qdd = joint_trajectory(model, path, x)
+        tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
+        return cls(t_nodes, x_nodes, u, t, q, qd, qdd, tau, dict(meta or {}))
+
+    def states(self) -> np.ndarray:
+        """Chain states (m, 12) on the dense grid t."""
+        return sample_chain(self.t_nodes, self.x_nodes, self.u, self.t)
+
+    def save(self, path: str | Path) -> None:
+        """Write ``path`` (.npz) and its ``.json`` sidecar, atomically; the json goes last."""
+        path = Path(path).with_suffix(".npz")
+        self.validate(str(path))
+        write_npz(path, **{k: getattr(self, k) for k in ARRAY_SHAPES})
+        write_json(path.with_suffix(".json"), self.meta)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Trajectory":
+        """Read a trajectory file; a missing, incomplete or non-finite one is a PlanFileError."""
+        path = Path(path)
+        if not path.is_file():
+            raise PlanFileError(f"trajectory file not found: {path}")
+        try:
+            with np.load(path) as data:
+                arrays = {k: np.array(data[k], float) for k in ARRAY_SHAPES if k in data}
+        except (OSError, ValueError) as exc:
+            raise PlanFileError(f"{path}: not a readable .npz trajectory ({exc})") from None
+        missing = [k for k in ARRAY_SHAPES if k not in arrays]
+        if missing:
+            raise PlanFileError(f"{path}: missing arrays {', '.join(missing)}")
+        sidecar = path.with_suffix(".json")
+        meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
+        traj = cls(**arrays, meta=meta)
+        traj.validate(str(path))
+        return traj
+
+    def validate(self, where: str = "trajectory") -> None:
+        """Check shapes, finiteness and monotonic time; raise PlanFileError naming the problem."""
+        n, m = len(self.u), len(self.t)
+        sizes = {"n": n, "n+1": n + 1, "m": m}
+        for key, shape in ARRAY_SHAPES.items():
+            arr = getattr(self, key)
+            want = tuple(sizes.get(d, d) for d in shape)
+            if arr.shape != want:
+                raise PlanFileError(f"{where}: {key} has shape {arr.shape}, expected {want}")
+            bad = np.argwhere(~np.isfinite(arr))
+            if bad.size:
+                raise PlanFileError(f"{where}: {key} holds a non-finite value {arr[tuple(bad[0])]} "
+                                    f"at index {tuple(int(i) for i in bad[0])}")
+        for key in ("t_nodes", "t"):
+            if np.any(np.diff(getattr(self, key)) <= 0):
+                raise PlanFileError(f"{where}: {key} is not strictly increasing")
