@@ -15,3 +15,7 @@ class UnreachableError(WaiterError, ValueError):
 
 class PlanFileError(WaiterError, ValueError):
     """A trajectory file is missing, incomplete or holds non-finite numbers."""
+
+
+class BackendError(WaiterError, ValueError):
+    """A backend name is unknown or its module cannot be loaded."""
