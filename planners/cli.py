@@ -11,7 +11,7 @@ def register(sub) -> None:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
+            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
+                raise  # a real import error inside an existing module
             continue
         module.register(sub)
