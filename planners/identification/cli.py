@@ -1,0 +1,73 @@
+"""``waiter identify``: the identification of Sect. 2.1 on the plant, to identified.json."""
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from waiter_env.plant import MeasurementNoise
+from waiter_env.scenario import PAPER_SCENARIO, load_scenario
+
+from .errors import IdentificationError
+from .excitation import ExcitationConfig
+from .measurement import MeasurementConfig
+from .pipeline import IdentifyConfig, identify
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "identify", help="identify the dynamic parameters on the plant (paper Sect. 2.1)",
+        description="Find the base parameters, optimize a Fourier excitation (min cond of the "
+                    "weighted information matrix), measure it on the PyBullet plant, fit by "
+                    "weighted least squares and verify on a second trajectory.",
+        epilog="example: waiter identify --out logs")
+    p.add_argument("--out", type=Path, default=Path("logs"), help="folder for identified.json and identification.png")
+    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the excitation start and the noise")
+    p.add_argument("--harmonics", type=int, default=5, help="N_F, harmonics of the Fourier series (eq. 4)")
+    p.add_argument("--w0", type=float, default=0.8, help="base frequency w0 in rad/s (eq. 4)")
+    p.add_argument("--periods", type=float, default=2.0, help="measured Fourier periods per run")
+    p.add_argument("--max-iter", type=int, default=150, help="SLSQP iterations")
+    p.add_argument("--tau-noise", type=float, default=MeasurementNoise().tau_std_frac,
+                   help="torque noise, standard deviation as a fraction of Q_max")
+    p.add_argument("--encoder-bits", type=int, default=20, help="encoder resolution: 2 pi / 2^bits rad")
+    p.add_argument("--no-noise", action="store_true", help="exact readouts (no quantization, no torque noise)")
+    p.add_argument("--cutoff-hz", type=float, default=MeasurementConfig().cutoff_hz,
+                   help="zero-phase low-pass corner for q and torques, Hz")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_identify)
+
+
+def config_from_args(args) -> IdentifyConfig:
+    if args.max_iter < 1:
+        raise IdentificationError(f"--max-iter must be >= 1, got {args.max_iter}")
+    if not 1 <= args.encoder_bits <= 40:
+        raise IdentificationError(f"--encoder-bits must be in 1..40, got {args.encoder_bits}")
+    if not (np.isfinite(args.tau_noise) and args.tau_noise >= 0):
+        raise IdentificationError(f"--tau-noise must be a fraction >= 0, got {args.tau_noise}")
+    noise = None if args.no_noise else replace(
+        MeasurementNoise(), encoder_resolution_rad=2 * np.pi / 2**args.encoder_bits, tau_std_frac=args.tau_noise)
+    excitation = ExcitationConfig(n_harmonics=args.harmonics, w0_rad_s=args.w0, max_iter=args.max_iter)
+    excitation.check()
+    measurement = MeasurementConfig(n_periods=args.periods, noise=noise, cutoff_hz=args.cutoff_hz)
+    measurement.check()
+    return IdentifyConfig(excitation=excitation, measurement=measurement, seed=args.seed)
+
+
+def cmd_identify(args) -> int:
+    config = config_from_args(args)
+    scenario = load_scenario(args.scenario)
+    result = identify(scenario, config, progress=not args.quiet)
+    json_path, png_path = result.write(args.out)
+    v, exc = result.verification, result.excitation
+    print(f"base parameters: {result.base.n_base} (of 72 standard, friction included)")
+    print(f"excitation: cond(information) {exc.cond_start:.4g} at the seeded start -> "
+          f"{exc.cond_optimized:.4g} optimized ({exc.cond_start / exc.cond_optimized:.1f}x), "
+          f"clearance >= {exc.check_optimized['min_clearance_m']:.3f} m")
+    print("verification RMS error / Q_max per joint: identified "
+          + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error"]) + "; nominal without friction "
+          + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error_nominal"]))
+    print(f"wrote {json_path} and {png_path} in {result.wall_time_s['total']:.1f} s")
+    return 0

@@ -1,0 +1,182 @@
+"""The whole identification of Sect. 2.1, from base parameters to the verified model file."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from waiter_env.atomic import write_json
+from waiter_env.scenario import Scenario
+
+from .base_parameters import BaseParameters, find_base_parameters
+from .clearance import Clearance
+from .estimation import Estimate, weighted_least_squares
+from .excitation import ExcitationConfig, ExcitationLimits, ExcitationResult, optimize_excitation, seeded_start
+from .measurement import MeasurementConfig, ProcessedData, process, run_on_plant
+from .regressor import standard_names, stacked_regressor
+from .verification import plot_verification, verify
+
+VERIFICATION_SEED_OFFSET = 1000
+
+
+def base_count_note(base: BaseParameters) -> str:
+    """Why the base-parameter count is what it is, and why it is not the paper's 40."""
+    per_body = [int(np.sum((base.independent >= 10 * i) & (base.independent < 10 * (i + 1)))) for i in range(6)]
+    n_fric = int(np.sum(base.independent >= 60))
+    return (f"{base.n_base} = {base.n_base - n_fric} inertial + {n_fric} friction (viscous and Coulomb "
+            f"per joint): the rank of the 72-column regressor (10 standard parameters per body in "
+            f"pinocchio's order, plus friction) by QR with column pivoting. Independent columns per "
+            f"body 1..6: {per_body}; the others are lumped into them (base_definitions). "
+            f"{base.n_base - n_fric} of 60 is the usual count for a 6R arm of this structure "
+            f"(REFERENCE.md: 36 + 12 = 48 for a generic 6R with friction). The paper reports 40 for "
+            f"its RX130L without stating its parameterization (it cites Neubauer et al. 2014); counts "
+            f"of that size follow from assuming some inertia terms zero (products of inertia, lateral "
+            f"centres of mass) or from another friction model; we assume neither.")
+
+
+STANDARD_EQUIVALENT_RULE = (
+    "nominal standard parameters with the independent columns shifted so that base_map @ pi "
+    "equals base_parameters: the regressor gives exactly the identified base model's torques, and "
+    "every body keeps a nonzero mass (pinocchio's FromDynamicParameters divides by it)")
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """Settings of a whole identification run (seeded: the same seed gives the same file)."""
+
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
+    base_samples: int = 600
+    seed: int = 0
+
+
+@dataclass
+class Identification:
+    """Everything a run found; ``document()`` is the identified.json content."""
+
+    scenario: Scenario
+    config: IdentifyConfig
+    base: BaseParameters
+    p_true: np.ndarray
+    estimate: Estimate
+    excitation: ExcitationResult
+    limits: ExcitationLimits
+    verification: dict
+    traces: dict
+    measurement: dict
+    wall_time_s: dict
+
+    def standard_equivalent(self) -> np.ndarray:
+        anchor = self.scenario.robot_model(friction=False).standard_parameters()
+        return self.base.standard_equivalent(self.estimate.p_base, anchor)
+
+    def document(self) -> dict:
+        p, p_true = self.estimate.p_base, self.p_true
+        scale = np.maximum(np.abs(p_true), 1e-3 * np.abs(p_true).max())
+        return {
+            "format": "waiter identified model (waiter_env/identified.py)",
+            "standard_equivalent": self.standard_equivalent().tolist(),
+            "standard_equivalent_rule": STANDARD_EQUIVALENT_RULE,
+            "standard_names": standard_names(),
+            "n_base": self.base.n_base,
+            "base_parameter_count_note": base_count_note(self.base),
+            "base_parameters": p.tolist(),
+            "base_parameters_std": self.estimate.std.tolist(),
+            "base_parameters_true": p_true.tolist(),
+            "base_parameters_rel_error": ((p - p_true) / scale).tolist(),
+            "independent_columns": self.base.independent.tolist(),
+            "base_map": self.base.base_map.tolist(),
+            "base_definitions": self.base.definitions(),
+            "base_rank": {"rank_tol": self.base.rank_tol, "rank_gap": self.base.rank_gap,
+                          "samples": self.config.base_samples},
+            "verification": self.verification,
+            "excitation": {**self.excitation.to_json(), "limits": self.limits.to_json()},
+            "measurement": self.measurement,
+            "estimation": self.estimate.to_json(),
+            "seed": self.config.seed,
+            "scenario_source": self.scenario.source,
+            "scenario": self.scenario.to_dict(),
+            "wall_time_s": self.wall_time_s,
+        }
+
+    def write(self, out_dir: str | Path) -> tuple[Path, Path]:
+        """identified.json and identification.png in out_dir, both written atomically."""
+        out = Path(out_dir)
+        json_path, png_path = out / "identified.json", out / "identification.png"
+        v = self.verification
+        plot_verification(png_path, self.traces, self.scenario.limits.tau_max_nm,
+                          v["rel_rms_error"], v["rel_rms_error_nominal"])
+        write_json(json_path, {**self.document(), "plot": png_path.name})
+        return json_path, png_path
+
+
+def fit(model, base: BaseParameters, data: ProcessedData, tau_max_nm) -> Estimate:
+    """Weighted least squares (eq. 10) on processed samples."""
+    Y = base.columns(stacked_regressor(model, data.q, data.qd, data.qdd))
+    return weighted_least_squares(Y, data.tau, tau_max_nm, base.definitions())
+
+
+def identify(scenario: Scenario, config: IdentifyConfig = IdentifyConfig(),
+             progress: bool = True) -> Identification:
+    """Base parameters, optimized excitation, measurement on the plant, weighted least squares
+    and verification on a second trajectory."""
+    clock = _Clock()
+    model = scenario.robot_model()
+    tau_max = np.asarray(scenario.limits.tau_max_nm, float)
+    base = find_base_parameters(model, config.base_samples, config.seed)
+    p_true = base.from_standard(model.standard_parameters())
+    clock.lap("base_parameters")
+    limits = ExcitationLimits.from_scenario(scenario, model, config.excitation)
+    with Clearance(scenario) as clearance:
+        exc = optimize_excitation(model, base, clearance, limits, tau_max, config.excitation,
+                                  config.seed, progress)
+        verif_traj = seeded_start(model, clearance, limits, config.excitation,
+                                  config.seed + VERIFICATION_SEED_OFFSET)
+    clock.lap("excitation")
+    mconf = config.measurement
+    raw = run_on_plant(scenario, exc.optimized, mconf, config.seed, progress, "excitation run")
+    data = process(raw, mconf)
+    estimate = fit(model, base, data, tau_max)
+    clock.lap("measurement_and_fit")
+    raw_v = run_on_plant(scenario, verif_traj, mconf, config.seed + VERIFICATION_SEED_OFFSET, progress,
+                         "verification run")
+    data_v = process(raw_v, mconf)
+    pi_nominal = scenario.robot_model(friction=False).standard_parameters()
+    summary, traces = verify(model, base, estimate.p_base, pi_nominal, data_v, tau_max)
+    summary["trajectory"] = verif_traj.to_json()
+    summary["trajectory_seed"] = config.seed + VERIFICATION_SEED_OFFSET
+    clock.lap("verification")
+    measurement = {"config": _plain(asdict(mconf)), "dt_s": raw.dt_s,
+                   "excitation_run": _run_summary(raw, data), "verification_run": _run_summary(raw_v, data_v),
+                   "derivatives": "qd, qdd from the sampled q: zero-phase Butterworth low-pass "
+                                  "(scipy.signal.sosfiltfilt) and central differences"}
+    return Identification(scenario, config, base, p_true, estimate, exc, limits, summary, traces,
+                          measurement, clock.laps)
+
+
+def _run_summary(raw, data: ProcessedData) -> dict:
+    return {"duration_s": float(len(raw.t_s) * raw.dt_s), "steps": len(raw.t_s),
+            "samples_used": len(data.t_s), "saturated_steps": raw.saturated_steps,
+            "max_tracking_error_rad": raw.max_tracking_error_rad.tolist()}
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+class _Clock:
+    def __init__(self):
+        self.t0 = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = now - self.last
+        self.laps["total"] = now - self.t0
+        self.last = now
