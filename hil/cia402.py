@@ -1,0 +1,118 @@
+"""The drive side of the CiA 402 state machine (canopen only has the master side).
+
+``StateMachine.command(controlword)`` applies the transitions of CiA 402 (numbers in the
+comments); ``fault()``, ``quick_stop_done()`` and ``fault_reaction_done()`` are the drive's own
+events. ``statusword`` encodes the state (bits 0-6) plus "voltage enabled" (4), "remote" (9),
+"target reached" (10), "internal limit active" (11), "following error" (13).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+NOT_READY = "NOT READY TO SWITCH ON"
+SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
+READY_TO_SWITCH_ON = "READY TO SWITCH ON"
+SWITCHED_ON = "SWITCHED ON"
+OPERATION_ENABLED = "OPERATION ENABLED"
+QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
+FAULT_REACTION_ACTIVE = "FAULT REACTION ACTIVE"
+FAULT = "FAULT"
+
+STATE_BITS = {NOT_READY: 0x00, SWITCH_ON_DISABLED: 0x40, READY_TO_SWITCH_ON: 0x21, SWITCHED_ON: 0x23,
+              OPERATION_ENABLED: 0x27, QUICK_STOP_ACTIVE: 0x07, FAULT_REACTION_ACTIVE: 0x0F, FAULT: 0x08}
+VOLTAGE_ENABLED, REMOTE, TARGET_REACHED, INTERNAL_LIMIT, FOLLOWING_ERROR = 0x10, 0x200, 0x400, 0x800, 0x2000
+FAULT_RESET_BIT = 0x80
+ENERGISED = (OPERATION_ENABLED, QUICK_STOP_ACTIVE, FAULT_REACTION_ACTIVE)
+
+MODE_CSP, MODE_CSV, MODE_CST = 8, 9, 10
+SUPPORTED_MODES = (MODE_CSP, MODE_CSV, MODE_CST)
+
+
+def decode_command(cw: int) -> str | None:
+    """The device-control command of a controlword (bit 7 aside), or None for a reserved pattern."""
+    if (cw & 0x02) == 0:
+        return "disable voltage"
+    if (cw & 0x06) == 0x02:
+        return "quick stop"
+    if (cw & 0x07) == 0x06:
+        return "shutdown"
+    if (cw & 0x0F) == 0x07:
+        return "switch on"
+    if (cw & 0x0F) == 0x0F:
+        return "enable operation"
+    return None
+
+
+@dataclass
+class StateMachine:
+    """The drive's CiA 402 state; ``quick_stop_option`` is 0x605A (0-2: end in SWITCH ON DISABLED,
+    5-6: stay in QUICK STOP ACTIVE)."""
+
+    state: str = SWITCH_ON_DISABLED  # transitions 0 and 1 happen at power-up
+    last_controlword: int = 0
+    quick_stop_option: int = 2
+    flags: int = 0
+
+    @property
+    def statusword(self) -> int:
+        sw = STATE_BITS[self.state] | REMOTE | self.flags
+        if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON) + ENERGISED:
+            sw |= VOLTAGE_ENABLED
+        return sw
+
+    def command(self, cw: int) -> str:
+        """Apply a controlword; return the new state."""
+        rising_reset = bool(cw & FAULT_RESET_BIT) and not (self.last_controlword & FAULT_RESET_BIT)
+        self.last_controlword = cw
+        s, cmd = self.state, decode_command(cw)
+        if s == FAULT:
+            if rising_reset:
+                self.state = SWITCH_ON_DISABLED  # 15
+            return self.state
+        if s == FAULT_REACTION_ACTIVE or cw & FAULT_RESET_BIT:
+            return self.state
+        if s == SWITCH_ON_DISABLED and cmd == "shutdown":
+            self.state = READY_TO_SWITCH_ON  # 2
+        elif s == READY_TO_SWITCH_ON:
+            if cmd == "switch on":
+                self.state = SWITCHED_ON  # 3
+            elif cmd == "enable operation":
+                self.state = OPERATION_ENABLED  # 3 + 4
+            elif cmd in ("disable voltage", "quick stop"):
+                self.state = SWITCH_ON_DISABLED  # 7
+        elif s == SWITCHED_ON:
+            if cmd == "enable operation":
+                self.state = OPERATION_ENABLED  # 4
+            elif cmd == "shutdown":
+                self.state = READY_TO_SWITCH_ON  # 6
+            elif cmd in ("disable voltage", "quick stop"):
+                self.state = SWITCH_ON_DISABLED  # 10
+        elif s == OPERATION_ENABLED:
+            if cmd == "switch on":
+                self.state = SWITCHED_ON  # 5
+            elif cmd == "shutdown":
+                self.state = READY_TO_SWITCH_ON  # 8
+            elif cmd == "disable voltage":
+                self.state = SWITCH_ON_DISABLED  # 9
+            elif cmd == "quick stop":
+                self.state = QUICK_STOP_ACTIVE  # 11
+        elif s == QUICK_STOP_ACTIVE:
+            if cmd == "disable voltage":
+                self.state = SWITCH_ON_DISABLED  # 12
+            elif cmd == "enable operation" and self.quick_stop_option >= 5:
+                self.state = OPERATION_ENABLED  # 16
+        return self.state
+
+    def fault(self) -> None:
+        """A fault was detected: transition 13 (from any state but FAULT)."""
+        if self.state != FAULT:
+            self.state = FAULT_REACTION_ACTIVE
+
+    def fault_reaction_done(self) -> None:
+        if self.state == FAULT_REACTION_ACTIVE:
+            self.state = FAULT  # 14
+
+    def quick_stop_done(self) -> None:
+        """The quick-stop ramp reached standstill: transition 12 for options 0-4."""
+        if self.state == QUICK_STOP_ACTIVE and self.quick_stop_option < 5:
+            self.state = SWITCH_ON_DISABLED

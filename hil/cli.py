@@ -1,0 +1,133 @@
+"""``waiter hil ...``: replay a plan or a CAN log through the emulated CiA 402 drives; bus load."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from waiter_env.cli import add_scenario_option
+from waiter_env.scenario import load_scenario
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    hil = sub.add_parser("hil", help="CiA 402 drive emulators on a CAN bus: replay plans and logs",
+                         description="Hardware-in-the-loop harness: CANopen master, six emulated CiA 402 "
+                                     "drives, python-can bus (virtual by default).",
+                         epilog="examples:\n  waiter hil replay logs/plan/plan.npz --out logs/hil\n"
+                                "  waiter hil replay-log logs/hil/hil.log --out logs/hil-again\n"
+                                "  waiter hil busload --cycle-ms 0.4",
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    hsub = hil.add_subparsers(dest="hil_command", required=True, metavar="HIL_COMMAND")
+
+    p = hsub.add_parser("replay", help="stream a plan over the bus to the drives",
+                        description="Stream PLAN.npz over CAN to the six drive emulators and write "
+                                    "hil_trace.npz, hil.json and the CAN log to --out.",
+                        epilog="example: waiter hil replay plan.npz --out logs/hil --fault drop:0x301:0.5-0.52")
+    p.add_argument("plan", type=Path, help="trajectory file (.npz)")
+    _common(p)
+    p.add_argument("--can-log", default=None, help="CAN log path; the suffix picks the format "
+                                                   "(.log candump, .asc, .blf; default: OUT/hil.log)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable): drop|delay|duplicate|corrupt|corrupt-length:IDS[:T0-T1[:N]], "
+                        "drive:NODE@T, bus-off@T")
+    p.add_argument("--faults", type=Path, default=None, help='JSON file {"faults": [SPEC, ...], "seed": 0}')
+    p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's random choices")
+    p.add_argument("--settle-s", type=float, default=0.1, help="hold the last setpoint this long after the plan, s")
+    p.add_argument("--real-bus", action="store_true", help="allow enabling drives on a non-virtual interface")
+    p.set_defaults(func=cmd_replay)
+
+    p = hsub.add_parser("replay-log", help="feed a recorded CAN log to the drives",
+                        description="Feed the master's frames of a CAN log (any python-can format) to "
+                                    "fresh drive emulators on a fresh plant; write the trace to --out.",
+                        epilog="example: waiter hil replay-log logs/hil/hil.log --out logs/hil-log")
+    p.add_argument("log", type=Path, help="CAN log (.log, .asc, .blf, ...)")
+    _common(p)
+    p.add_argument("--plan", type=Path, default=None, help="the plan the log came from (its start pose)")
+    p.set_defaults(func=cmd_replay_log)
+
+    p = hsub.add_parser("busload", help="bus load of six axes at a given cycle",
+                        description="Print the bus load of the harness's PDO layout; exit 2 if it does not fit.",
+                        epilog="example: waiter hil busload --cycle-ms 0.4")
+    p.add_argument("--axes", type=int, default=6)
+    _bus_options(p)
+    p.set_defaults(func=cmd_busload)
+
+
+def _bus_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cycle-ms", type=float, default=2.0, help="bus (SYNC) cycle, ms (a multiple of 0.4)")
+    p.add_argument("--bitrate", type=float, default=1e6, help="nominal bit rate, bit/s")
+    p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
+    p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate, bit/s")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    add_scenario_option(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--interface", default="virtual", help="python-can interface (default: virtual)")
+    p.add_argument("--channel", default=None, help="its channel (default: a unique virtual channel)")
+    p.add_argument("--paced", action="store_true", help="run against the wall clock and report jitter")
+    _bus_options(p)
+
+
+def _config(args, faults=None):
+    from .bus import BusConfig
+    from .busload import BusTiming
+    from .faults import FaultConfig
+    from .runner import HilConfig
+
+    timing = BusTiming(args.bitrate, args.fd, args.data_bitrate)
+    bus = BusConfig(args.interface, args.channel, timing, args.cycle_ms * 1e-3,
+                    0.0 if args.interface == "virtual" else 0.002)
+    return HilConfig(bus=bus, faults=faults or FaultConfig(), paced=args.paced,
+                     real_bus=getattr(args, "real_bus", False), settle_s=getattr(args, "settle_s", 0.1))
+
+
+def _faults(args):
+    from .faults import load_fault_file, parse_fault_specs
+
+    config = parse_fault_specs(args.fault, args.seed)
+    if args.faults is not None:
+        extra = load_fault_file(args.faults, args.seed)
+        config = type(config)(config.frames + extra.frames, config.drive_faults + extra.drive_faults,
+                              config.bus_off_s if config.bus_off_s is not None else extra.bus_off_s, config.seed)
+    return config
+
+
+def cmd_replay(args) -> int:
+    from waiter_env.trajectory import Trajectory
+
+    from .replay import replay_plan
+
+    scenario = load_scenario(args.scenario)
+    plan = Trajectory.load(args.plan)
+    result = replay_plan(scenario, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan))
+    _print_summary(result.summary)
+    return 0 if result.summary.get("error") is None else 1
+
+
+def cmd_replay_log(args) -> int:
+    from waiter_env.trajectory import Trajectory
+
+    from .replay import replay_log
+
+    scenario = load_scenario(args.scenario)
+    q0 = Trajectory.load(args.plan).q[0] if args.plan is not None else None
+    result = replay_log(scenario, args.log, args.out, _config(args), q0=q0)
+    _print_summary(result.summary)
+    return 0
+
+
+def cmd_busload(args) -> int:
+    from .busload import BusTiming, bus_load, check_bus_load
+    from .master import cyclic_frame_bytes
+
+    load = bus_load(cyclic_frame_bytes(args.axes), args.cycle_ms * 1e-3,
+                    BusTiming(args.bitrate, args.fd, args.data_bitrate))
+    print(json.dumps(load.as_dict()))
+    check_bus_load(load)
+    return 0
+
+
+def _print_summary(summary: dict) -> None:
+    keys = ("t_s", "rtf", "max_cup_slip_m", "max_tracking_error_rad", "drive_faults", "error", "jitter")
+    print(json.dumps({k: summary[k] for k in keys if k in summary}))

@@ -1,0 +1,185 @@
+"""Replay: a plan streamed over the bus to the drives, or a recorded CAN log fed to the drives.
+
+``replay_plan`` writes ``hil_trace.npz`` (the trace), ``hil.json`` (the run summary: the keys
+of ``run.json`` plus bus load, frame counts, drive faults and events) and the CAN log (candump
+``.log`` by default, ``.asc``/``.blf`` by suffix). Everything is written, whole and atomically,
+also when the run ends in a fault or an exception: the log and the trace up to that point.
+
+``replay_log`` reads a log with ``can.LogReader`` (paced: through ``can.MessageSync``), feeds the
+frames the master sent (everything but the drives' own TPDOs, SDO responses, EMCY and
+heartbeats) to freshly powered drives on a fresh plant, and steps the plant up to each frame's
+time. In lock-step a log of ``replay_plan`` reproduces its trace exactly.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+from tqdm import tqdm
+
+from waiter_env.atomic import write_json, write_npz
+from waiter_env.errors import WaiterError
+
+from .busload import BusLoadWarning
+from .runner import NODE_IDS, HilConfig, HilRig, jitter_stats
+from .safety import check_plan
+
+DRIVE_SERVICES = (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)
+
+
+class ReplayError(WaiterError, ValueError):
+    """A log that cannot be read or replayed."""
+
+
+@dataclass
+class ReplayResult:
+    """Paths written and the summary."""
+
+    out_dir: Path
+    summary: dict
+    trace: dict
+
+
+def from_drive(can_id: int, node_ids=NODE_IDS) -> bool:
+    """The frame is one a drive sends (TPDO, SDO response, EMCY, heartbeat)."""
+    node = can_id & 0x7F
+    return node in node_ids and (can_id & 0x780) in DRIVE_SERVICES
+
+
+def _tracking(trace: dict) -> dict:
+    if not len(trace["q_ref"]):
+        return {}
+    err = trace["q_ref"] - trace["q"][: len(trace["q_ref"])]
+    return {"max_tracking_error_rad": np.abs(err).max(axis=0).tolist(),
+            "rms_tracking_error_rad": np.sqrt((err**2).mean(axis=0)).tolist()}
+
+
+def summarize(rig: HilRig, trace: dict, wall_s: float, extra: dict) -> dict:
+    """The hil.json content: run.json's keys, then the bus and the drives."""
+    plant = rig.plant
+    has_cups = bool(plant.cups.ids)
+    out = {
+        **extra,
+        "backend": "hil",
+        "steps": int(plant.steps),
+        "t_s": float(plant.steps * rig.dt_s),
+        "wall_s": wall_s,
+        "rtf": float(plant.steps * rig.dt_s / wall_s) if wall_s > 0 else None,
+        "max_cup_slip_m": plant.cup_slip_m().tolist() if has_cups else [],
+        "cup_fell": plant.cup_fell().tolist() if has_cups else [],
+        "saturated_steps": int(np.count_nonzero((np.abs(trace["tau_nm"]) >= plant.tau_max_nm).any(axis=1)))
+        if len(trace["tau_nm"]) else 0,
+        **_tracking(trace),
+        "bus": {"interface": rig.config.bus.interface, "channel": rig.link.channel,
+                "cycle_s": rig.config.bus.cycle_s, "fd": rig.config.bus.timing.fd,
+                "bitrate_bit_s": rig.config.bus.timing.bitrate_bit_s, "load": rig.load.as_dict()},
+        "frames": rig.link.stats.as_dict(),
+        "drives": [d.status() for d in rig.station.drives],
+        "drive_faults": [e.as_dict() for e in rig.station.events() if e.code],
+        "drive_events": [e.as_dict() for e in rig.station.events()],
+        "faults_injected": rig.faults.record.counts() if rig.faults is not None else {},
+        "fault_config": rig.config.faults.as_dict(),
+        "bus_off_at_s": rig.bus_off_at_s,
+        "mode": "paced" if rig.config.paced else "lockstep",
+    }
+    if rig.master is not None:
+        out["master"] = {"states": rig.master.states() if "master" not in rig.link.bus_off else None,
+                         "emcy": rig.master.emcy, "events": rig.master.events,
+                         "heartbeats": rig.master.heartbeats.tolist(), "syncs": rig.master.sync_count}
+    if rig.config.paced:
+        out["jitter"] = {**jitter_stats(rig.jitter_s), "missed_deadlines": rig.overruns}
+    return out
+
+
+def write_outputs(rig: HilRig, out_dir: Path, log_path: Path, summary: dict) -> dict:
+    trace = rig.trace.arrays()
+    write_npz(out_dir / "hil_trace.npz", **trace)
+    rig.link.write_log(log_path)
+    summary["can_log"] = str(log_path)
+    write_json(out_dir / "hil.json", summary)
+    return trace
+
+
+def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_log: str | None = None,
+                plan_path: str | None = None, gains=None, progress: bool = True) -> ReplayResult:
+    """Stream ``plan`` over the bus; write the trace, hil.json and the CAN log to ``out_dir``."""
+    out_dir = Path(out_dir)
+    log_path = Path(can_log) if can_log else out_dir / "hil.log"
+    model = scenario.robot_model(friction=False)
+    check_plan(plan, model, scenario.limits.tau_max_nm, scenario.limits.qd_max_rad_s)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", BusLoadWarning)
+        rig = HilRig(scenario, config, plan.q[0], gains=gains)
+    for w in caught:
+        print(f"waiter hil: warning: {w.message}")
+    cycles = int(np.ceil((len(plan.t) - 1) / rig.steps_per_cycle)) + int(
+        np.ceil(config.settle_s / config.bus.cycle_s))
+    t0 = time.perf_counter()
+    error = None
+    try:
+        with tqdm(total=cycles, desc="hil replay", unit="cycle", mininterval=0.5, disable=not progress) as bar:
+            try:
+                rig.run_plan(plan, bar)
+            except WaiterError as exc:
+                error = str(exc)
+        extra = {"plan": plan_path, "t_e": plan.t_e, "error": error,
+                 "bus_load_warning": [str(w.message) for w in caught]}
+        summary = summarize(rig, rig.trace.arrays(), time.perf_counter() - t0, extra)
+        trace = write_outputs(rig, out_dir, log_path, summary)
+    finally:
+        rig.close()
+    return ReplayResult(out_dir, summary, trace)
+
+
+def read_log(path: str | Path) -> list[can.Message]:
+    """Every frame of a CAN log (any python-can format, by suffix); a bad file is a ReplayError."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReplayError(f"CAN log not found: {path}")
+    try:
+        return list(can.LogReader(str(path)))
+    except Exception as exc:  # python-can raises many kinds for a malformed file
+        raise ReplayError(f"{path}: not a readable CAN log ({type(exc).__name__}: {exc})") from None
+
+
+def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=None, gains=None,
+               progress: bool = True, can_log: str | None = None) -> ReplayResult:
+    """Feed the master's frames of a CAN log to fresh drives on a fresh plant (module docstring)."""
+    from waiter_env.plant import default_start
+
+    out_dir = Path(out_dir)
+    frames = [m for m in read_log(log_file) if not from_drive(m.arbitration_id) and not m.is_error_frame]
+    if not frames:
+        raise ReplayError(f"{log_file}: no frames from a master to replay")
+    q0 = default_start(scenario) if q0 is None else q0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BusLoadWarning)
+        rig = HilRig(scenario, config, q0, gains=gains, with_master=False)
+    t_first = frames[0].timestamp
+    source = can.MessageSync(frames, timestamps=True) if config.paced else frames
+    rig.power_up()
+    t0 = time.perf_counter()
+    lateness = []
+    try:
+        with tqdm(total=len(frames), desc="hil replay-log", unit="frame", mininterval=0.5,
+                  disable=not progress) as bar:
+            for msg in source:
+                target = int(round((msg.timestamp - t_first) / rig.dt_s))
+                if rig.plant.steps < target:
+                    rig.inner_steps(target - rig.plant.steps)
+                if config.paced:
+                    lateness.append(time.perf_counter() - t0 - (msg.timestamp - t_first))
+                rig.link.inject(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                                            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame))
+                bar.update(1)
+        rig.jitter_s = lateness
+        summary = summarize(rig, rig.trace.arrays(), time.perf_counter() - t0,
+                            {"replayed_log": str(log_file), "replayed_frames": len(frames)})
+        trace = write_outputs(rig, out_dir, Path(can_log) if can_log else out_dir / "hil.log", summary)
+    finally:
+        rig.close()
+    return ReplayResult(out_dir, summary, trace)

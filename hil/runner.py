@@ -1,0 +1,253 @@
+"""The runner: plant, drive station, master and bus in one deterministic loop.
+
+Lock-step (default): one bus cycle (2 ms = 5 plant steps) is
+
+1. delayed frames whose time has come go on the wire (fault injection);
+2. the master sends SYNC; the drives latch the setpoints received since the last SYNC and
+   answer with their TPDOs (position actual);
+3. the master sends the setpoints of two cycles ahead (RPDO2, RPDO3 per axis);
+4. five times: every drive's 400 us loop computes its torque from the plant's joint, the plant
+   steps once with the six torques, due heartbeats go out.
+
+Every frame is dispatched synchronously by the ``Link``; time is the plant's. A run therefore
+repeats bit for bit. Paced mode runs the same cycle against the wall clock and reports how late
+each cycle started (jitter: median, p99, max) and how many cycles overran their deadline.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from waiter_env.control import CascadedPDGains, default_gains
+from waiter_env.errors import WaiterError
+from waiter_env.plant import Plant, PlantConfig
+
+from .bus import BusConfig, Link
+from .busload import bus_load, check_bus_load
+from .drive import DriveStation
+from .faults import FaultConfig, FrameFaults
+from .master import DriveSettings, Master, cyclic_frame_bytes
+
+NODE_IDS = (1, 2, 3, 4, 5, 6)
+
+
+class RunnerError(WaiterError, ValueError):
+    """A run configuration that cannot work (cycle not a multiple of the plant step, ...)."""
+
+
+@dataclass(frozen=True)
+class HilConfig:
+    """One HIL run.
+
+    Attributes:
+        bus: interface, channel, bit rates and bus cycle.
+        settings: what the master writes to the drives.
+        faults: fault injection (empty: none).
+        paced: run against the wall clock instead of lock-step.
+        real_bus: allow enabling drives on an interface other than virtual.
+        settle_s: how long the runner keeps holding the last setpoint after the plan, s.
+    """
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    settings: DriveSettings = field(default_factory=DriveSettings)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    paced: bool = False
+    real_bus: bool = False
+    settle_s: float = 0.1
+
+
+@dataclass
+class Trace:
+    """What happened, per plant step (k rows) and per bus cycle (c rows); SI units."""
+
+    t_s: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    qd: list = field(default_factory=list)
+    tau_nm: list = field(default_factory=list)
+    q_ref: list = field(default_factory=list)
+    cycle_t_s: list = field(default_factory=list)
+    statusword: list = field(default_factory=list)
+    position_actual: list = field(default_factory=list)
+    cup_slip_m: list = field(default_factory=list)
+
+    def arrays(self) -> dict:
+        return {k: np.asarray(v, float if k != "statusword" else np.int64) for k, v in self.__dict__.items()}
+
+
+class HilRig:
+    """Plant, six drives, the master and the bus for one run (``close()`` when done).
+
+    Args:
+        scenario: the scenario (limits, plant).
+        config: the HIL configuration.
+        q0: (6,) start joints, rad (the plan's first sample).
+        gains: the drives' cascaded PD gains (default: ``control.default_gains`` at q0).
+        plant_config: plant options.
+        with_master: build the master (False for replaying a CAN log straight to the drives).
+    """
+
+    def __init__(self, scenario, config: HilConfig, q0, gains: CascadedPDGains | None = None,
+                 plant_config: PlantConfig = PlantConfig(), with_master: bool = True):
+        self.scenario, self.config = scenario, config
+        self.plant = Plant(scenario, plant_config, q0)
+        self.dt_s = self.plant.dt_s
+        cycle = config.bus.cycle_s
+        self.steps_per_cycle = int(round(cycle / self.dt_s))
+        if self.steps_per_cycle < 1 or abs(self.steps_per_cycle * self.dt_s - cycle) > 1e-9:
+            raise RunnerError(f"bus cycle {cycle} s is not a multiple of the plant step {self.dt_s} s")
+        self.load = check_bus_load(bus_load(cyclic_frame_bytes(len(NODE_IDS)), cycle, config.bus.timing,
+                                            heartbeats=len(NODE_IDS),
+                                            heartbeat_period_s=config.settings.heartbeat_ms * 1e-3))
+        self._wall0 = time.time()
+        self.faults = FrameFaults(config.faults, self.now_s, cycle) if config.faults.frames else None
+        self.link = Link(config.bus, self.now_s, self.faults)
+        model = scenario.robot_model(friction=False)
+        self.station = DriveStation(self.link, NODE_IDS, self.dt_s, self.plant.q, self.now_s)
+        self.master = None
+        if with_master:
+            self.master = Master(self.link, NODE_IDS, scenario.limits.tau_max_nm, model.q_min_rad, model.q_max_rad, cycle)
+        self.gains = gains if gains is not None else default_gains(model, self.plant.q0, self.dt_s)
+        self.trace = Trace()
+        self.jitter_s: list[float] = []
+        self.overruns = 0
+        self.bus_off_at_s = None
+        self._drive_faults = list(config.faults.drive_faults)
+
+    # --- time ---------------------------------------------------------------------------------
+    def now_s(self) -> float:
+        """The frames' clock: plant time in lock-step, wall time (s since the epoch) when paced."""
+        if self.config.paced:
+            return time.time()
+        return self.plant.steps * self.dt_s
+
+    # --- phases -------------------------------------------------------------------------------
+    def power_up(self) -> None:
+        self.station.boot()
+
+    def start(self, first, second) -> None:
+        """Configure and enable: ``first`` (q, qd, tau) is pre-loaded before enabling (the torque
+        offset the brake hands over to), ``second`` is the knot at the end of the first cycle."""
+        self.power_up()
+        self.master.configure(self.gains, self.config.settings)
+        self.master.send_setpoints(*first)
+        self.master.enable(real_bus=self.config.real_bus)
+        self.master.send_setpoints(*second)
+
+    def cycle(self, setpoint, q_ref_block=None) -> None:
+        """One bus cycle: SYNC, feedback, the next setpoint (q, qd, tau), then the drives' loops."""
+        self._inject_due()
+        self.link.release_delayed()
+        master = self.master
+        if master is not None and "master" not in self.link.bus_off:
+            master.sync()
+            if setpoint is not None:
+                master.send_setpoints(*setpoint)
+        self.trace.cycle_t_s.append(self.plant.steps * self.dt_s)
+        self.inner_steps(self.steps_per_cycle, q_ref_block)
+        self._record_cycle()
+
+    def inner_steps(self, n: int, q_ref_block=None) -> None:
+        plant, station, tr = self.plant, self.station, self.trace
+        for i in range(n):
+            tau = station.step(plant._q, plant._qd)
+            plant.step(tau)
+            self.link.tick()
+            tr.t_s.append(plant.steps * self.dt_s)
+            tr.q.append(plant._q)
+            tr.qd.append(plant._qd)
+            tr.tau_nm.append(plant.tau_applied_nm)
+            if q_ref_block is not None:
+                tr.q_ref.append(q_ref_block[i])
+
+    def _record_cycle(self) -> None:
+        tr = self.trace
+        tr.statusword.append([d.sm.statusword for d in self.station.drives])
+        if self.master is not None:
+            tr.position_actual.append(self.master.position_actual_rad.copy())
+        if self.plant.cups.ids:
+            tr.cup_slip_m.append(self.plant.cup_slip_m())
+
+    def _inject_due(self) -> None:
+        now = self.plant.steps * self.dt_s
+        for node, at in list(self._drive_faults):
+            if now >= at - 1e-9:
+                self.station.by_id[node].inject_fault()
+                self._drive_faults.remove((node, at))
+        off = self.config.faults.bus_off_s
+        if off is not None and self.bus_off_at_s is None and now >= off - 1e-9:
+            self.bus_off_at_s = now
+            self.link.set_bus_off("master")
+
+    def finish(self) -> None:
+        """Back to SWITCH ON DISABLED if the master can still talk to the drives."""
+        if self.master is not None and "master" not in self.link.bus_off:
+            self.master.disable()
+
+    # --- the plan -----------------------------------------------------------------------------
+    def run_plan(self, plan, progress=None) -> None:
+        """Stream ``plan`` (a Trajectory on the plant grid) over the bus, then hold for settle_s."""
+        n = self.steps_per_cycle
+        m = len(plan.t)
+        settle = int(np.ceil(self.config.settle_s / (n * self.dt_s)))
+        cycles = int(np.ceil((m - 1) / n)) + settle
+
+        def sample(k):
+            k = min(k, m - 1)
+            return plan.q[k], plan.qd[k], plan.tau_ff[k]
+
+        idx = np.minimum(np.arange(cycles * n + 1), m - 1)
+        q_ref = plan.q[idx]
+        self.start(sample(0), sample(n))
+        pace = _Pacer(n * self.dt_s) if self.config.paced else None
+        try:
+            for j in range(cycles):
+                if pace is not None:
+                    pace.wait(j)
+                self.cycle(sample((j + 2) * n), q_ref[j * n + 1:(j + 1) * n + 1])
+                if pace is not None:
+                    pace.done(j)
+                if progress is not None:
+                    progress.update(1)
+        finally:
+            if pace is not None:
+                self.jitter_s, self.overruns = pace.lateness_s, pace.overruns
+            self.finish()
+
+    def close(self) -> None:
+        self.link.close()
+        self.plant.close()
+
+
+class _Pacer:
+    """Wall-clock pacing of bus cycles: sleep to each cycle's start, record how late it began."""
+
+    def __init__(self, cycle_s: float):
+        self.cycle_s = cycle_s
+        self.t0 = time.perf_counter()
+        self.lateness_s: list[float] = []
+        self.overruns = 0
+
+    def wait(self, j: int) -> None:
+        target = self.t0 + j * self.cycle_s
+        while True:
+            remaining = target - time.perf_counter()
+            if remaining <= 0:
+                break
+            if remaining > 2e-4:
+                time.sleep(remaining - 1e-4)
+        self.lateness_s.append(time.perf_counter() - target)
+
+    def done(self, j: int) -> None:
+        if time.perf_counter() > self.t0 + (j + 1) * self.cycle_s:
+            self.overruns += 1
+
+
+def jitter_stats(lateness_s) -> dict:
+    """Median, p99 and max of the cycles' start lateness, in us."""
+    if not len(lateness_s):
+        return {"cycles": 0}
+    a = np.asarray(lateness_s) * 1e6
+    return {"cycles": int(a.size), "median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
+            "max_us": float(a.max())}

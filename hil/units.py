@@ -1,0 +1,27 @@
+"""The drive's integer units (documented in the EDS file too) and the EDS file we ship."""
+from __future__ import annotations
+
+from pathlib import Path
+
+EDS_PATH = Path(__file__).with_name("drive402.eds")
+
+POSITION_UNIT_RAD = 1e-6        # 0x607A, 0x6064, 0x6065, 0x607D: one increment
+VELOCITY_UNIT_RAD_S = 1e-6      # 0x60B1, 0x606C, 0x60FF, 0x6080
+ACCEL_UNIT_RAD_S2 = 1e-6        # 0x6084, 0x6085
+RATED_TORQUE_FRACTION = 0.25    # 0x6076 = this fraction of tau_max; torques in per mille of it
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
+
+# EMCY error codes (CiA 301 / 402)
+EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_RPDO_TIMEOUT = 0x8250
+EMCY_HEARTBEAT = 0x8130
+EMCY_BUS_OFF_RECOVERED = 0x8140
+EMCY_PARAMETER = 0x6320
+EMCY_DRIVE_HARDWARE = 0x5530    # "a drive that faults": injected internal hardware fault
+ERR_REG_GENERIC, ERR_REG_COMMUNICATION, ERR_REG_PROFILE = 0x01, 0x10, 0x20
+
+
+def to_increments(value: float, unit: float, lo: int = INT32_MIN, hi: int = INT32_MAX) -> int:
+    """Round an SI value to the integer unit, clamped to the type's range."""
+    return int(min(max(round(value / unit), lo), hi))
