@@ -155,7 +155,8 @@ class DriveEmulator:
         self.q_rad, self.qd_rad_s, self.tau_nm = float(q0_rad), 0.0, 0.0
         self._brake_rad, self._hold_tau_nm = float(q0_rad), 0.0
         self._rx: dict[int, int] = {}
-        self._fresh = False
+        self._fresh_objs: set[int] = set()
+        self._cyclic_objs: set[int] = set()
         self._k0, self._k1 = _Knot(q0_rad), _Knot(q0_rad)
         self._primed = False
         self._phase_steps = 0
@@ -201,6 +202,8 @@ class DriveEmulator:
             if pdo.enabled:
                 pdo.callbacks = [self._on_rpdo]
                 self.rpdo_lengths[pdo.cob_id] = pdo.length // 8
+        self._cyclic_objs = {i for pdo in self.node.rpdo.map.values() if pdo.enabled and (pdo.trans_type or 0) <= 240
+                             for i, _, _ in self._codecs[pdo.cob_id] if i in CYCLIC_SETPOINTS}
         self.cyclic_tpdos = [t for t in self.node.tpdo.map.values() if t.enabled and 1 <= (t.trans_type or 0) <= 240]
         self.event_tpdos = [t for t in self.node.tpdo.map.values() if t.enabled and (t.trans_type or 0) >= 254]
         p = self.node.sdo[0x60C2]
@@ -218,7 +221,7 @@ class DriveEmulator:
             self.p.gains[index] = float(value)
         elif index in CYCLIC_SETPOINTS:
             self._rx[index] = int(value)
-            self._fresh = True
+            self._fresh_objs.add(index)
         else:
             self._param(index, subindex, value)
 
@@ -322,7 +325,7 @@ class DriveEmulator:
         self._k1 = _Knot(self.q_rad, 0.0, tau0)
         self._k0 = self._k1
         self._hold_tau_nm = tau0
-        self._primed, self._fresh = True, False
+        self._primed, self._fresh_objs = True, set()
         self._missed_in_row, self._since_sync_steps, self._fe_time_s = 0, 0, 0.0
         self.sm.flags &= ~cia402.FOLLOWING_ERROR
 
@@ -410,7 +413,7 @@ class DriveEmulator:
                 self._set_mode(value)
             elif index in CYCLIC_SETPOINTS:
                 self._rx[index] = value
-                self._fresh = True
+                self._fresh_objs.add(index)
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         if self.node.nmt.state != "OPERATIONAL":
@@ -425,26 +428,30 @@ class DriveEmulator:
                 tpdo.transmit()
 
     def _latch(self) -> None:
-        """The setpoint received since the last SYNC becomes the knot one bus cycle ahead."""
+        """The setpoints received since the last SYNC become the knot one bus cycle ahead. An
+        object whose RPDO did not come is extrapolated (position at the last knot's velocity) or
+        held (velocity and torque offsets), and the cycle counts as missed."""
         self._phase_steps = 0
-        k1, T = self._k1, self.p.cycle_s
-        if self._fresh:
-            new = _Knot(self._rx.get(0x607A, 0) * POSITION_UNIT_RAD, self._rx.get(0x60B1, 0) * VELOCITY_UNIT_RAD_S,
-                        self._rx.get(0x60B2, 0) * 1e-3 * self.p.rated_torque_nm)
-            new.pos_rad = min(max(new.pos_rad, self.p.pos_min_rad), self.p.pos_max_rad)
-            self._target_vel = self._rx.get(0x60FF, 0) * VELOCITY_UNIT_RAD_S
-            self._target_tau = self._rx.get(0x6071, 0) * 1e-3 * self.p.rated_torque_nm
-            self._k0, self._k1, self._fresh = k1, new, False
+        k1, T, rx, fresh = self._k1, self.p.cycle_s, self._rx, self._fresh_objs
+        rated = self.p.rated_torque_nm
+        pos = rx[0x607A] * POSITION_UNIT_RAD if 0x607A in fresh else k1.pos_rad + k1.vel_rad_s * T
+        vel = rx[0x60B1] * VELOCITY_UNIT_RAD_S if 0x60B1 in fresh else k1.vel_rad_s
+        tau = rx[0x60B2] * 1e-3 * rated if 0x60B2 in fresh else k1.tau_nm
+        if 0x60FF in fresh:
+            self._target_vel = rx[0x60FF] * VELOCITY_UNIT_RAD_S
+        if 0x6071 in fresh:
+            self._target_tau = rx[0x6071] * 1e-3 * rated
+        self._k0 = k1
+        self._k1 = _Knot(min(max(pos, self.p.pos_min_rad), self.p.pos_max_rad), vel, tau)
+        complete = self._cyclic_objs <= fresh
+        self._fresh_objs = set()
+        if complete:
             self._missed_in_row = 0
             return
-        # no setpoint this cycle: extrapolate at constant velocity and count the miss
-        self._k0 = k1
-        self._k1 = _Knot(k1.pos_rad + k1.vel_rad_s * T, k1.vel_rad_s, k1.tau_nm)
-        if self._primed:  # always, once enabled (kept for clarity of the watchdog's start)
-            self.counters.missed_cycles += 1
-            self._missed_in_row += 1
-            if self._missed_in_row >= self.p.loss_limit:
-                self._comm_loss(f"RPDO missing for {self._missed_in_row} cycles")
+        self.counters.missed_cycles += 1
+        self._missed_in_row += 1
+        if self._missed_in_row >= self.p.loss_limit:
+            self._comm_loss(f"RPDO missing for {self._missed_in_row} cycles")
 
     # --- the 400 us loop ---------------------------------------------------------------------
     def step(self, q_rad: float, qd_rad_s: float) -> float:
@@ -519,8 +526,10 @@ class DriveEmulator:
         dv = self._ramp_decel * self.dt_s
         v = self._ramp_v
         v = v - dv if v > dv else (v + dv if v < -dv else 0.0)
-        self._ramp_v = v
-        self._ramp_q += v * self.dt_s
+        q_next = self._ramp_q + v * self.dt_s
+        if not self.p.pos_min_rad <= q_next <= self.p.pos_max_rad:  # the demand stops at a limit
+            q_next, v = min(max(q_next, self.p.pos_min_rad), self.p.pos_max_rad), 0.0
+        self._ramp_v, self._ramp_q = v, q_next
         tau = self._hold_tau_nm + self._loop(self._ramp_q, v, q, qd)
         if v == 0.0:
             self._ramp_done()

@@ -178,7 +178,7 @@ class Master:
     def disable(self) -> None:
         """Back to SWITCH ON DISABLED (the brakes hold the axes)."""
         for node in self.nodes:
-            if node.state != "FAULT":
+            if node.state not in ("FAULT", "FAULT REACTION ACTIVE", "SWITCH ON DISABLED"):
                 self._walk(node, "SWITCH ON DISABLED")
 
     def _walk(self, node: BaseNode402, target: str) -> None:

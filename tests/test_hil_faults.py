@@ -1,0 +1,125 @@
+"""Every fault-injection case with the drive reaction CiA 402 prescribes, recorded whole."""
+import can
+import numpy as np
+import pytest
+
+from hil.faults import FaultSpecError, parse_fault_specs
+from hil.runner import HilConfig
+from hil_helpers import gentle_plan, make_rig
+
+
+@pytest.fixture(scope="module")
+def plan(scenario, model):
+    return gentle_plan(scenario, model, t_e=0.4, ds=0.01, n=8)
+
+
+def run(scenario, plan, specs, seed=0, settle_s=0.06):
+    rig = make_rig(scenario, plan.q[0], HilConfig(faults=parse_fault_specs(specs, seed), settle_s=settle_s))
+    rig.run_plan(plan)
+    return rig
+
+
+@pytest.fixture(scope="module")
+def clean(scenario, plan):
+    rig = run(scenario, plan, [])
+    yield rig
+    rig.close()
+
+
+def drive(rig, node):
+    return rig.station.by_id[node]
+
+
+def test_clean_run_has_no_misses_and_no_faults(clean):
+    assert all(d.counters.missed_cycles == 0 and d.counters.malformed == 0 for d in clean.station.drives)
+    assert not [e for e in clean.station.events() if e.code]
+
+
+def test_one_dropped_rpdo_is_bridged_by_extrapolation(scenario, plan, clean):
+    rig = run(scenario, plan, ["drop:0x302:0.1-0.1"])
+    d = drive(rig, 2)
+    assert d.counters.missed_cycles == 1 and d.sm.state == "SWITCH ON DISABLED"  # normal end
+    assert not [e for e in rig.station.events() if e.code]
+    err = np.abs(np.array(rig.trace.q) - np.array(clean.trace.q)).max()
+    assert 0 < err < 1e-4
+    rig.close()
+
+
+def test_rpdos_missing_for_three_cycles_quick_stop_with_emcy_8250(scenario, plan):
+    rig = run(scenario, plan, ["drop:0x303,0x403:0.1-0.106"])
+    d = drive(rig, 3)
+    assert d.counters.missed_cycles == 3
+    assert ("RPDO missing for 3 cycles", 0x8250) in [(e.what, e.code) for e in d.events]
+    assert "OPERATION ENABLED -> QUICK STOP ACTIVE" in [e.what for e in d.events]
+    assert "quick stop: standstill" in [e.what for e in d.events]
+    assert [e["code"] for e in rig.master.emcy if e["node_id"] == 3] == ["0x8250"]
+    rig.close()
+
+
+def test_delayed_rpdos_arrive_a_cycle_late(scenario, plan, clean):
+    rig = run(scenario, plan, ["delay:0x301,0x401:0.1-0.2:2"])
+    d = drive(rig, 1)
+    assert d.counters.missed_cycles == 1  # the first delayed cycle has no setpoint; then stale by one
+    assert rig.faults.record.counts() == {"delay": 2 * 51}
+    lag = np.abs(np.array(rig.trace.q)[:, 0] - np.array(clean.trace.q)[:, 0]).max()
+    assert 1e-7 < lag < 1e-3 and d.sm.state == "SWITCH ON DISABLED"
+    rig.close()
+
+
+def test_duplicated_frames_change_nothing(scenario, plan, clean):
+    rig = run(scenario, plan, ["duplicate:0x304,0x404"])
+    duplicates = rig.faults.record.counts()["duplicate"]
+    assert duplicates > 400 and drive(rig, 4).counters.rpdos == drive(clean, 4).counters.rpdos + duplicates
+    assert np.array_equal(np.array(rig.trace.q), np.array(clean.trace.q))
+    rig.close()
+
+
+def test_corrupted_position_faults_the_drive_by_following_error(scenario, plan):
+    """The sign bit of the target position flipped: the demand jumps to the software limit, the
+    following error outlasts 0x6066, the drive faults (EMCY 0x8611), the master stops the rest."""
+    rig = run(scenario, plan, ["corrupt:0x305:0.1-0.12:31"], settle_s=0.5)
+    d = drive(rig, 5)
+    assert d.sm.state == "FAULT" and d.error_code == 0x8611
+    assert any(e["node_id"] == 5 and e["code"] == "0x8611" for e in rig.master.emcy)
+    assert rig.master.stopping
+    assert all(drive(rig, n).sm.state == "SWITCH ON DISABLED" for n in (1, 2, 3, 4, 6))
+    rig.close()
+
+
+def test_corrupted_length_is_counted_and_ignored(scenario, plan):
+    rig = run(scenario, plan, ["corrupt-length:0x306:0.1-0.1"])
+    d = drive(rig, 6)
+    assert d.counters.malformed == 1 and d.counters.missed_cycles == 1
+    assert not [e for e in rig.station.events() if e.code]
+    rig.close()
+
+
+def test_a_drive_that_faults_stops_the_robot(scenario, plan):
+    rig = run(scenario, plan, ["drive:2@0.1"])
+    assert drive(rig, 2).sm.state == "FAULT"
+    assert [e["code"] for e in rig.master.emcy if e["node_id"] == 2] == ["0x5530"]
+    assert all(drive(rig, n).sm.state == "SWITCH ON DISABLED" for n in (1, 3, 4, 5, 6))
+    assert np.abs(rig.plant.qd).max() < 0.05  # ramped to standstill, the brakes hold
+    rig.close()
+
+
+def test_master_bus_off_makes_the_drives_quick_stop_and_the_log_keeps_it_all(scenario, plan, tmp_path):
+    from hil.replay import replay_plan
+    config = HilConfig(faults=parse_fault_specs(["bus-off@0.1"]), settle_s=0.06)
+    result = replay_plan(scenario, plan, tmp_path, config, progress=False)
+    s = result.summary
+    assert s["bus_off_at_s"] == pytest.approx(0.1)
+    assert {(f["node_id"], f["code"]) for f in s["drive_faults"]} >= {(n, "0x8250") for n in range(1, 7)}
+    assert all(d["state"] == "SWITCH ON DISABLED" for d in s["drives"])
+    log = list(can.LogReader(str(tmp_path / "hil.log")))
+    emcy = [m for m in log if 0x81 <= m.arbitration_id <= 0x86 and m.data[:2] == b"\x50\x82"]
+    assert len(emcy) == 6 and all(m.timestamp > 0.1 for m in emcy)  # on the wire, unheard by the master
+    trace = np.load(tmp_path / "hil_trace.npz")
+    assert len(trace["q"]) == s["steps"] and s["master"]["syncs"] == 50  # 0 .. 0.098 s
+
+
+def test_bad_fault_specs_are_one_line_errors():
+    with pytest.raises(FaultSpecError, match="unknown frame fault 'explode'"):
+        parse_fault_specs(["explode:0x301"])
+    with pytest.raises(FaultSpecError, match="cannot parse fault spec 'drive:x@1'"):
+        parse_fault_specs(["drive:x@1"])
