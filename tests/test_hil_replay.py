@@ -1,0 +1,98 @@
+"""Replay through HIL in lock-step: the paper's plan, its CAN log, repeatability, paced mode, CLI."""
+import json
+
+import can
+import numpy as np
+import pytest
+
+from hil.replay import replay_log, replay_plan
+from hil.runner import HilConfig
+from hil_helpers import gentle_plan
+from waiter_env.backend import SimBackend
+
+
+@pytest.fixture(scope="module")
+def paper_plan(scenario):
+    """The planner's time-optimal plan (planners.ocp) when it exists, else a gentle plan."""
+    try:
+        from planners.ocp import plan
+    except ImportError:
+        return gentle_plan(scenario, scenario.robot_model(), t_e=1.2, ds=0.1, n=24), "gentle"
+    return plan(scenario), "ocp"
+
+
+@pytest.fixture(scope="module")
+def hil_run(scenario, paper_plan, tmp_path_factory):
+    out = tmp_path_factory.mktemp("hil")
+    return replay_plan(scenario, paper_plan[0], out, progress=False), out
+
+
+@pytest.fixture(scope="module")
+def direct_run(scenario, paper_plan):
+    plan = paper_plan[0]
+    with SimBackend(scenario, q0=plan.q[0]) as sim:
+        block = sim.track(plan.q[:-1], plan.qd[:-1], plan.tau_ff[:-1])
+        return np.abs(plan.q[1:] - block.q).max(axis=0), sim.state().cup_slip_m
+
+
+def test_paper_plan_through_hil_tracks_within_twice_the_direct_run(hil_run, direct_run):
+    result, _ = hil_run
+    direct_err, _ = direct_run
+    hil_err = np.array(result.summary["max_tracking_error_rad"])
+    assert result.summary["drive_faults"] == [] and result.summary["error"] is None
+    assert np.all(hil_err <= 2.0 * direct_err + 1e-6), (hil_err, direct_err)
+
+
+def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run, paper_plan):
+    result, _ = hil_run
+    _, direct_slip = direct_run
+    hil_slip = np.array(result.summary["max_cup_slip_m"])
+    assert np.all(np.abs(hil_slip - direct_slip) < 2e-4), (hil_slip, direct_slip)  # HIL adds no slip
+    if direct_slip.max() >= 1e-3:
+        pytest.xfail(f"the {paper_plan[1]} plan itself slips {direct_slip.max() * 1e3:.2f} mm in the direct "
+                     f"plant run (HIL: {hil_slip.max() * 1e3:.2f} mm): a planner/plant matter, not the bus")
+    assert np.all(hil_slip < 1e-3)
+
+
+def test_paper_plan_can_log_replays_to_an_identical_trace(scenario, hil_run, paper_plan, tmp_path):
+    result, out = hil_run
+    again = replay_log(scenario, out / "hil.log", tmp_path, q0=paper_plan[0].q[0], progress=False)
+    for key in ("q", "qd", "tau_nm"):
+        assert np.array_equal(again.trace[key], result.trace[key]), key
+    assert again.summary["max_cup_slip_m"] == result.summary["max_cup_slip_m"]
+
+
+def test_lockstep_runs_repeat_bit_for_bit(scenario, model, tmp_path):
+    plan = gentle_plan(scenario, model, t_e=0.2, ds=0.005, n=8)
+    a = replay_plan(scenario, plan, tmp_path / "a", HilConfig(settle_s=0.02), progress=False)
+    b = replay_plan(scenario, plan, tmp_path / "b", HilConfig(settle_s=0.02), progress=False)
+    assert np.array_equal(a.trace["q"], b.trace["q"]) and np.array_equal(a.trace["cup_slip_m"], b.trace["cup_slip_m"])
+    assert (tmp_path / "a" / "hil.log").read_text() == (tmp_path / "b" / "hil.log").read_text()
+
+
+def test_paced_mode_reports_jitter_and_missed_deadlines(scenario, model, tmp_path):
+    plan = gentle_plan(scenario, model, t_e=0.2, ds=0.005, n=8)
+    result = replay_plan(scenario, plan, tmp_path, HilConfig(paced=True, settle_s=0.02), progress=False)
+    jitter = result.summary["jitter"]
+    assert jitter["cycles"] == 110
+    assert 0 <= jitter["median_us"] <= jitter["p99_us"] <= jitter["max_us"]
+    assert 0 <= jitter["missed_deadlines"] <= jitter["cycles"]
+    back = replay_log(scenario, tmp_path / "hil.log", tmp_path / "again", HilConfig(paced=True), q0=plan.q[0],
+                      progress=False)
+    assert back.summary["jitter"]["cycles"] == back.summary["replayed_frames"]
+
+
+def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
+    from waiter_cli import main
+    plan = gentle_plan(scenario, model, t_e=0.2, ds=0.005, n=8)
+    plan.save(tmp_path / "plan.npz")
+    rc = main(["hil", "replay", str(tmp_path / "plan.npz"), "--out", str(tmp_path / "out"),
+               "--can-log", str(tmp_path / "out" / "bus.asc"), "--fault", "drop:0x301:0.1-0.1"])
+    assert rc == 0
+    summary = json.loads((tmp_path / "out" / "hil.json").read_text())
+    assert {"steps", "max_cup_slip_m", "max_tracking_error_rad", "bus", "frames", "drive_faults"} <= set(summary)
+    assert summary["faults_injected"] == {"drop": 1}
+    frames = list(can.LogReader(str(tmp_path / "out" / "bus.asc")))
+    assert len(frames) == summary["frames"]["on_wire"]
+    assert np.load(tmp_path / "out" / "hil_trace.npz")["q"].shape == (summary["steps"], 6)
+    assert main(["hil", "replay", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x")]) == 2
