@@ -86,12 +86,14 @@ class HilRig:
         gains: the drives' cascaded PD gains (default: ``control.default_gains`` at q0).
         plant_config: plant options.
         with_master: build the master (False for replaying a CAN log straight to the drives).
+        plant: an existing plant to drive (not closed by ``close``) instead of a new one.
     """
 
     def __init__(self, scenario, config: HilConfig, q0, gains: CascadedPDGains | None = None,
-                 plant_config: PlantConfig = PlantConfig(), with_master: bool = True):
+                 plant_config: PlantConfig = PlantConfig(), with_master: bool = True, plant: Plant | None = None):
         self.scenario, self.config = scenario, config
-        self.plant = Plant(scenario, plant_config, q0)
+        self._owns_plant = plant is None
+        self.plant = Plant(scenario, plant_config, q0) if plant is None else plant
         self.dt_s = self.plant.dt_s
         cycle = config.bus.cycle_s
         self.steps_per_cycle = int(round(cycle / self.dt_s))
@@ -217,7 +219,8 @@ class HilRig:
 
     def close(self) -> None:
         self.link.close()
-        self.plant.close()
+        if self._owns_plant:
+            self.plant.close()
 
 
 class _Pacer:
