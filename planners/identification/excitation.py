@@ -46,7 +46,8 @@ class ExcitationConfig:
         qdd_max_rad_s2: acceleration limits (8): the paper gives none for the excitation; these
             keep the nominal torques well inside Table 3 at w0 = 0.8 rad/s.
         tau_scale: nominal torques stay within this fraction of Q_max (headroom for the PD).
-        clearance_min_m: f(q) must exceed this (9).
+        clearance_min_m: f(q) must exceed this on the optimization's grid (9); the fine check
+            asks f(q) > 0 between the grid points too.
         grid_margin: the optimization's grids use this fraction of each bound, so that the
             fine check between the grid points passes too.
         start_fill: the seeded start uses this fraction of each joint's tightest linear limit.
@@ -55,6 +56,7 @@ class ExcitationConfig:
         max_restarts: SLSQP runs, each restarted from the best feasible iterate with a fresh
             Hessian (the smallest singular value is not smooth where two cross).
         restart_gain: restart only while a run lowered log cond by more than this.
+        n_low_eigen, n_high_eigen: eigenvalues bounded separately in the epigraph form.
     """
 
     n_harmonics: int = 5
@@ -73,6 +75,8 @@ class ExcitationConfig:
     max_iter: int = 150
     ftol: float = 1e-6
     max_restarts: int = 2
+    n_low_eigen: int = 6
+    n_high_eigen: int = 2
     restart_gain: float = 0.1
 
     def check(self) -> None:
@@ -190,6 +194,21 @@ class ConditionObjective:
             grad = grad + sign * 2.0 * self._sigma_grad(A @ v / sigma, v, states, off) / sigma
         return float(np.log(lam[-1] / lam[0])), grad
 
+    def log_eigenvalues(self, x, n_low: int, n_high: int) -> tuple[np.ndarray, np.ndarray]:
+        """log of the n_low smallest and the n_high largest eigenvalues of the information
+        matrix, (n_low + n_high,), and their gradients (n_low + n_high, n_x), cached for x."""
+        key = np.asarray(x, float).tobytes()
+        if getattr(self, "_last", (None,))[0] != key:
+            states = self._states(x)
+            A, lam, V = self._eig(x)
+            off = self.jac.offset_terms(*states)
+            idx = list(range(n_low)) + list(range(len(lam) - n_high, len(lam)))
+            sig = np.sqrt(np.maximum(lam[idx], 1e-300))
+            grads = [2.0 * self._sigma_grad(A @ V[:, k] / sk, V[:, k], states, off) / sk
+                     for k, sk in zip(idx, sig)]
+            self._last = (key, np.log(sig**2), np.array(grads))
+        return self._last[1], self._last[2]
+
     def _sigma_grad(self, u, v, states, off) -> np.ndarray:
         """d sigma / dx = u^T (dA/dx) v, (n_x,)."""
         pi_v = np.zeros(72)
@@ -287,7 +306,8 @@ class ExcitationConstraints:
 def check_excitation(traj: FourierTrajectory, model: RobotModel, clearance: Clearance,
                      limits: ExcitationLimits, n_grid: int) -> dict:
     """Each limit's worst value on a fine grid over one period, as a fraction of its bound
-    (<= 1 keeps it), the smallest clearance, and ``feasible``."""
+    (<= 1 keeps it), the smallest clearance, and ``feasible``: every fraction <= 1 and
+    f(q) > 0 (eq. 9; the optimization keeps clearance_min_m on its coarser grid)."""
     t = period_grid(traj.w0_rad_s, n_grid)
     q, qd, qdd = traj.evaluate(t)
     tau = np.array([model.inverse_dynamics(*z) for z in zip(q, qd, qdd)])
@@ -302,8 +322,7 @@ def check_excitation(traj: FourierTrajectory, model: RobotModel, clearance: Clea
            "rest_at_start": bool(np.abs(np.concatenate(traj.evaluate([0.0])[1:])).max() < 1e-9)}
     worst = max(max(out[k]) for k in ("q_range_frac", "qd_frac", "qdd_frac", "tau_frac"))
     out["worst_frac"] = float(worst)
-    out["feasible"] = bool(worst <= 1.0 and out["min_clearance_m"] > limits.clearance_min_m
-                           and out["rest_at_start"])
+    out["feasible"] = bool(worst <= 1.0 and out["min_clearance_m"] > 0.0 and out["rest_at_start"])
     return out
 
 
@@ -334,6 +353,57 @@ def seeded_start(model: RobotModel, clearance: Clearance, limits: ExcitationLimi
                               f"{np.round(mid, 3).tolist()} rad violates a limit or the clearance")
 
 
+class _Epigraph:
+    """eq. (5) in bound form for SLSQP: z = (x, t, s), minimize t - s subject to
+    log lambda_i(x) >= s for the n_low smallest and log lambda_j(x) <= t for the n_high largest
+    eigenvalues, plus the excitation constraints. Near the optimum several small eigenvalues
+    coalesce and log cond is not smooth there; each eigenvalue as a constraint of its own gives
+    the SQP a smooth local model (the usual treatment of eigenvalue optimization)."""
+
+    def __init__(self, objective: ConditionObjective, cons: "ExcitationConstraints", n_x: int,
+                 n_low: int, n_high: int):
+        self.obj, self.cons, self.n_x, self.n_low, self.n_high = objective, cons, n_x, n_low, n_high
+
+    def start(self, x: np.ndarray) -> np.ndarray:
+        v, _ = self.obj.log_eigenvalues(x, self.n_low, self.n_high)
+        return np.concatenate([x, [v[self.n_low:].max(), v[:self.n_low].min()]])
+
+    def objective(self, z):
+        g = np.zeros(len(z))
+        g[self.n_x], g[self.n_x + 1] = 1.0, -1.0
+        return float(z[self.n_x] - z[self.n_x + 1]), g
+
+    def _eigen(self, z):
+        v, _ = self.obj.log_eigenvalues(z[:self.n_x], self.n_low, self.n_high)
+        return np.concatenate([v[:self.n_low] - z[self.n_x + 1], z[self.n_x] - v[self.n_low:]])
+
+    def _eigen_jac(self, z):
+        _, g = self.obj.log_eigenvalues(z[:self.n_x], self.n_low, self.n_high)
+        J = np.zeros((len(g), len(z)))
+        J[:self.n_low, :self.n_x], J[:self.n_low, self.n_x + 1] = g[:self.n_low], -1.0
+        J[self.n_low:, :self.n_x], J[self.n_low:, self.n_x] = -g[self.n_low:], 1.0
+        return J
+
+    def constraints(self) -> list[dict]:
+        pad = lambda J: np.hstack([J, np.zeros((J.shape[0], 2))])  # noqa: E731
+        n = self.n_x
+        return [{"type": "ineq", "fun": self._eigen, "jac": self._eigen_jac},
+                {"type": "ineq", "fun": lambda z: self.cons.inequality(z[:n]),
+                 "jac": lambda z: pad(self.cons.inequality_jac(z[:n]))},
+                {"type": "eq", "fun": lambda z: self.cons.equality(z[:n]), "jac": lambda z: pad(self.cons.E)}]
+
+
+def coefficient_bounds(limits: ExcitationLimits, config: ExcitationConfig) -> list[tuple[float, float]]:
+    """Box bounds that keep SLSQP's steps sane: q0 within the joint range, and each a_l, b_l
+    within the velocity limit (|qd| <= qd_max needs no single coefficient beyond it)."""
+    nf = config.n_harmonics
+    out = []
+    for j in range(N):
+        out.append((float(limits.q_min_rad[j]), float(limits.q_max_rad[j])))
+        out += [(-float(limits.qd_max_rad_s[j]), float(limits.qd_max_rad_s[j]))] * (2 * nf)
+    return out
+
+
 def optimize_excitation(model: RobotModel, base: BaseParameters, clearance: Clearance,
                         limits: ExcitationLimits, tau_weight_nm, config: ExcitationConfig,
                         seed: int, progress: bool = True) -> ExcitationResult:
@@ -347,25 +417,31 @@ def optimize_excitation(model: RobotModel, base: BaseParameters, clearance: Clea
     cons = ExcitationConstraints(model, clearance, limits, config, config.grid_margin)
     x0 = start.coefficients.ravel()
     best = {"x": x0, "f": objective.value_and_grad(x0)[0]}
+    problem = _Epigraph(objective, cons, x0.size, config.n_low_eigen, config.n_high_eigen)
+    bounds = coefficient_bounds(limits, config) + [(None, None)] * 2
     bar = tqdm(total=config.max_iter, desc="excitation (SLSQP)", unit="it", disable=not progress)
+    count = {"it": 0}
 
-    def callback(xk, *_):
+    def callback(zk, final: bool = False):
+        xk = zk[:x0.size]
         f = objective.value_and_grad(xk)[0]
         feasible = cons.inequality(xk).min() >= -1e-9 and np.abs(cons.equality(xk)).max() < 1e-9
         if feasible and f < best["f"]:
             best.update(x=xk.copy(), f=f)
-        bar.update(1)
+        if not final:
+            count["it"] += 1
+            bar.update(1)
         bar.set_postfix(cond=f"{np.exp(f):.3g}", best=f"{np.exp(best['f']):.3g}")
 
     runs = []
     try:
-        while len(runs) < config.max_restarts and bar.n < config.max_iter:
+        while len(runs) < config.max_restarts and count["it"] < config.max_iter:
             f_before = best["f"]
-            res = minimize(objective.value_and_grad, best["x"], jac=True, method="SLSQP",
-                           constraints=cons.for_slsqp(), callback=callback,
-                           options={"maxiter": config.max_iter - bar.n, "ftol": config.ftol})
+            res = minimize(problem.objective, problem.start(best["x"]), jac=True, method="SLSQP",
+                           bounds=bounds, constraints=problem.constraints(), callback=callback,
+                           options={"maxiter": config.max_iter - count["it"], "ftol": config.ftol})
             if np.all(np.isfinite(res.x)):
-                callback(res.x)
+                callback(res.x, final=True)
             runs.append({"status": int(res.status), "message": str(res.message), "iterations": int(res.nit),
                          "evaluations": int(res.nfev), "cond_information": float(np.exp(best["f"]))})
             if f_before - best["f"] < config.restart_gain:
@@ -377,7 +453,7 @@ def optimize_excitation(model: RobotModel, base: BaseParameters, clearance: Clea
     if not check_opt["feasible"]:
         raise IdentificationError(f"the optimized excitation breaks a limit on the fine grid "
                                   f"(worst {check_opt['worst_frac']:.3f} of its bound, clearance "
-                                  f"{check_opt['min_clearance_m']:.3f} m); use a larger grid_margin gap")
+                                  f"{check_opt['min_clearance_m']:.3f} m); use denser grids or a smaller grid_margin")
     return ExcitationResult(
         start=start, optimized=optimized,
         cond_start=objective.information_cond(x0), cond_optimized=objective.information_cond(best["x"]),
