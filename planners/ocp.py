@@ -1,0 +1,448 @@
+"""The time-optimal waiter OCP (paper Sect. 3.3, eqs. 20-33) by direct multiple shooting.
+
+Decision variables: the final time t_e, the chain states x_k = (p, p_dot, p_ddot) at n + 1 nodes
+with p = (s, q4, q5, q6) (eq. 21), and the jerks u_k held over each interval (eq. 20). The
+integrator chain (eq. 22) is linear, so each interval is integrated exactly. q1..q3 and their
+rates follow from the analytic IK of r_W(s) (eq. 13). At every node: joint velocity and motor
+torque limits (eqs. 24-25), non-slip of every cup (eqs. 17-19, 26) and the acceleration limits;
+the jerk limits bound u (eq. 30). Rest at both ends, the tray level at both ends (eqs. 28-33):
+the start pose is fixed (the path start with a level tray, yaw in the arm's plane); at the end
+s = 1 and the tray normal is vertical, its yaw left free.
+
+The node constraints are one CasADi SX function mapped over the nodes, so IPOPT's derivatives
+are generated once per node type, not per node. Between nodes the constraints are checked on the
+dense 400 us grid afterwards; a family that overshoots there is tightened at the nodes by its
+overshoot and the problem re-solved warm (``OcpOptions.refinements``).
+
+``plan`` is the entry point; ``WaiterOcp`` keeps the solver for warm re-solves (e.g. another mu).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import casadi as ca
+import numpy as np
+from tqdm import tqdm
+
+from waiter_env.errors import UnreachableError, WaiterError
+from waiter_env.model import RobotModel
+from waiter_env.scenario import Scenario
+from waiter_env.trajectory import Trajectory, joint_trajectory
+
+from .ocp_check import check_trajectory, node_times
+from .ocp_nlp import U_DIM, X_DIM, NodeModel, Transcription
+from .symbolic import SymbolicPath, SymbolicRobot, joint_motion, level_joint_motion
+from .toppra_baseline import BaselineError, LevelTrayPath, LevelTrayPlan, plan_level_tray
+
+G_CONE_SCALE = 9.81  # m/s^2, scales the friction-cone rows to O(1)
+
+
+class PlanningError(WaiterError):
+    """The OCP could not be solved: infeasible limits, an unreachable path or an IPOPT failure."""
+
+
+@dataclass(frozen=True)
+class OcpOptions:
+    """Settings of the OCP and IPOPT; None takes the scenario's value."""
+
+    n_intervals: int | None = None  # shooting intervals (scenario.ocp.n_intervals, 250)
+    k_jerk: float | None = None  # weight of u^T u in eq. (23) (scenario.ocp.k_jerk, 1e-5)
+    tilt: bool = True  # False: the tray is held level (and its yaw as at the start) all along
+    coulomb_smoothing_rad_s: float = 0.02  # sign(qd) ~ tanh(qd / this) inside the OCP only
+    cone_smoothing_m_s2: float = 0.01  # |f_t| ~ sqrt(f_x^2 + f_y^2 + this^2)
+    level_check: bool = True  # plan() also solves the level-tray OCP (the check against TOPP-RA)
+    compile: bool = True  # per-node functions as compiled C (needs cc; else CasADi's VM)
+    barrier_tol_factor: float = 100.0  # IPOPT: leave each barrier subproblem earlier (fewer iterations)
+    max_iter: int = 1000
+    mu_init: float = 1e-2  # IPOPT's initial barrier parameter for a cold solve
+    tol: float = 1e-6
+    refinements: int = 4  # warm re-solves that tighten families which overshoot between nodes
+    dense_tolerance: float = 1e-3  # allowed dense-grid overshoot of a ratio above 1
+    progress: bool = True
+    t_e_bounds_s: tuple[float, float] = (0.05, 60.0)
+
+
+@dataclass
+class SolveReport:
+    status: str
+    success: bool
+    iterations: int
+    wall_s: float
+    t_e: float
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback that advances a tqdm bar."""
+
+    def __init__(self, n_w: int, n_g: int, n_p: int):
+        ca.Callback.__init__(self)
+        self.sizes = (n_w, n_g, n_p)
+        self.bar = None
+        self.iterations = 0
+        self.construct("ipopt_progress", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        n_w, n_g, n_p = self.sizes
+        size = {"f": 1, "x": n_w, "lam_x": n_w, "g": n_g, "lam_g": n_g, "p": n_p, "lam_p": n_p}[name]
+        return ca.Sparsity.dense(size, 1)
+
+    def eval(self, arg):
+        self.iterations += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(t_e=f"{float(arg[0][0]):.4f}", refresh=False)
+        return [0]
+
+
+class WaiterOcp:
+    """The waiter OCP, built once; ``solve`` runs IPOPT, ``resolve`` warm-starts from the last solution.
+
+    Args:
+        scenario: path, cups, limits and OCP settings.
+        model: the robot model (nominal or identified); ``scenario.robot_model()`` if None.
+        options: ``OcpOptions``.
+    """
+
+    def __init__(self, scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None):
+        t0 = time.perf_counter()
+        self.scenario = scenario
+        self.model = model or scenario.robot_model()
+        self.options = options or OcpOptions()
+        self.n = self.options.n_intervals or scenario.ocp.n_intervals
+        self.k_jerk = scenario.ocp.k_jerk if self.options.k_jerk is None else self.options.k_jerk
+        self.path = scenario.wrist_path()
+        self.robot = SymbolicRobot(self.model)
+        self.spath = SymbolicPath(self.path)
+        q123_0 = self.model.ik_wrist(self.path.position(0.0))
+        self.wrist_start = self.model.level_tray_wrist(q123_0)
+        self.n_cups = scenario.cups.count
+        self.margin = scenario.limits.margin
+        # the level-tray OCP moves s only: its decision states are (s, s_dot, s_ddot)
+        x_free = np.arange(X_DIM) if self.options.tilt else np.array([0, 4, 8])
+        u_free = np.arange(U_DIM) if self.options.tilt else np.array([0])
+        self.nlp = Transcription(self._node_model(), self.n, self.k_jerk, x_free, u_free, self.n_cups,
+                                 compile_nodes=self.options.compile)
+        self._solvers = {}
+        self.tighten = self._no_tightening()
+        self.last = None
+        self.build_s = time.perf_counter() - t0
+
+    # --- symbolic pieces --------------------------------------------------------------------
+    def _node_motion(self, x):
+        if self.options.tilt:
+            return joint_motion(self.model, self.spath, x)
+        return level_joint_motion(self.model, self.robot, self.spath, x[0], x[4], x[8], self.wrist_start)
+
+    def _node_model(self) -> NodeModel:
+        """Node constraints (eqs. 24-26 and the acceleration limits) as one SX function of x (12,)."""
+        x = ca.SX.sym("x", X_DIM)
+        mu = ca.SX.sym("mu", self.n_cups)  # the planning friction coefficient of each cup
+        q, qd, qdd = self._node_motion(x)
+        tau, cups, R_IE = self.robot.dynamics_and_cups(q, qd, qdd, self.options.coulomb_smoothing_rad_s)
+        eps = self.options.cone_smoothing_m_s2
+        cone = [(ca.sqrt(cups[0, i] ** 2 + cups[1, i] ** 2 + eps**2) - mu[i] * cups[2, i]) / G_CONE_SCALE
+                for i in range(self.n_cups)]  # eq. (18) with f_z > eps / mu implied
+        lim = self.scenario.limits
+        # rows: qd (6) / limit, wrist qdd (3) / limit, tau (6) / limit, cones (n_cups)
+        g = ca.vertcat(qd / ca.DM(self.margin * lim.qd_max_rad_s),
+                       qdd[3:] / (self.margin * lim.wrist_qdd_max_rad_s2),
+                       tau / ca.DM(self.margin * lim.tau_max_nm), *cone)
+        self.node_rows = {"joint_velocity": slice(0, 6), "wrist_acceleration": slice(6, 9),
+                          "torque": slice(9, 15), "non_slip": slice(15, 15 + self.n_cups)}
+        self.motion_function = ca.Function("motion", [x], [q, qd, qdd], {"cse": True})
+        return NodeModel(ca.Function("node", [x, mu], [g], {"cse": True}),
+                         ca.Function("tray_normal_xy", [x], [R_IE[0:2, 2]], {"cse": True}))
+
+    def _solver(self, warm: bool):
+        key = "warm" if warm else "cold"
+        if key not in self._solvers:
+            progress = _Progress(self.nlp.n_w, self.nlp.n_g, self.n_cups)
+            ipopt = {"print_level": 0, "max_iter": self.options.max_iter, "tol": self.options.tol,
+                     "mu_init": self.options.mu_init, "barrier_tol_factor": self.options.barrier_tol_factor,
+                     "mumps_pivot_order": 0, "sb": "yes"}  # AMD ordering: the fastest here
+            if warm:
+                ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-5,
+                              "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                              "warm_start_slack_bound_push": 1e-6})
+            opts = {"ipopt": ipopt, "print_time": False, "iteration_callback": progress, "calc_lam_p": False,
+                    **self.nlp.derivatives}
+            self._solvers[key] = (ca.nlpsol(f"waiter_{key}", "ipopt", self.nlp.nlp, opts), progress)
+        return self._solvers[key]
+
+    # --- bounds -----------------------------------------------------------------------------
+    def _no_tightening(self) -> dict:
+        return {"joint_velocity": np.ones(6), "wrist_acceleration": np.ones(3), "torque": np.ones(6),
+                "non_slip": np.ones(self.n_cups)}
+
+    def bounds(self, mu: float):
+        """lbw, ubw, lbg, ubg and the parameter vector for friction coefficient mu."""
+        n, lim, m = self.n, self.scenario.limits, self.margin
+        inf = np.inf
+        lbx = np.full((X_DIM, n + 1), -inf)
+        ubx = np.full((X_DIM, n + 1), inf)
+        lbx[0], ubx[0] = 0.0, 1.0
+        lbx[4] = 0.0  # the path is followed forward
+        lbx[8], ubx[8] = -m * lim.s_dd_max_1_s2, m * lim.s_dd_max_1_s2
+        if self.options.tilt:
+            lbx[1:4] = self.model.q_min_rad[3:, None]
+            ubx[1:4] = self.model.q_max_rad[3:, None]
+        else:  # the wrist follows s; its chain states are unused and pinned to 0
+            lbx[1:4] = ubx[1:4] = lbx[5:8] = ubx[5:8] = lbx[9:12] = ubx[9:12] = 0.0
+        start = np.concatenate([[0.0], self.wrist_start if self.options.tilt else np.zeros(3), np.zeros(8)])
+        lbx[:, 0] = ubx[:, 0] = start
+        lbx[0, -1] = ubx[0, -1] = 1.0
+        lbx[4:, -1] = ubx[4:, -1] = 0.0
+        u_max = m * np.array([lim.s_ddd_max_1_s3] + [lim.wrist_jerk_max_rad_s3 * self.options.tilt] * 3)
+        lbu = np.repeat(-u_max[:, None], n, axis=1)
+        ubu = np.repeat(u_max[:, None], n, axis=1)
+        lbw = self.nlp.pack(self.options.t_e_bounds_s[0], lbx, lbu)
+        ubw = self.nlp.pack(self.options.t_e_bounds_s[1], ubx, ubu)
+        t = self.tighten
+        row_hi = np.concatenate([t["joint_velocity"], t["wrist_acceleration"], t["torque"], np.zeros(self.n_cups)])
+        row_lo = np.concatenate([-t["joint_velocity"], -t["wrist_acceleration"], -t["torque"],
+                                 np.full(self.n_cups, -inf)])
+        lbg = np.concatenate([np.zeros(self.nlp.n_defects), np.tile(row_lo, n + 1), np.zeros(2)])
+        ubg = np.concatenate([np.zeros(self.nlp.n_defects), np.tile(row_hi, n + 1), np.zeros(2)])
+        if not self.options.tilt:
+            lbg[-2:], ubg[-2:] = -inf, inf  # level by construction
+        p = m * mu * t["non_slip"]
+        return lbw, ubw, lbg, ubg, p
+
+    # --- initial guess ----------------------------------------------------------------------
+    def initial_guess(self, baseline: LevelTrayPlan | None, stretch: float = 1.1) -> np.ndarray:
+        """Decision vector from the TOPP-RA level-tray s(t), slowed by ``stretch`` to leave slack.
+
+        Without a baseline (TOPP-RA failed), a slow smooth rest-to-rest s(t) over 10 s.
+        """
+        n = self.n
+        if baseline is not None:
+            T = baseline.t_e * stretch
+            t = np.linspace(0.0, T, n + 1)
+            s, sd, sdd = baseline.sample(t / stretch)
+            sd, sdd = sd / stretch, sdd / stretch**2
+            sdd = np.convolve(np.pad(sdd, 2, mode="edge"), np.ones(5) / 5, mode="valid")
+            level_path = baseline.path
+        else:
+            T = 10.0
+            tau = np.linspace(0.0, 1.0, n + 1)
+            s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            sd = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+            sdd = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
+            level_path = LevelTrayPath(self.model, self.path, self.robot)
+        sdd[0] = sdd[-1] = 0.0
+        X = np.zeros((X_DIM, n + 1))
+        X[0], X[4], X[8] = s, sd, sdd
+        if self.options.tilt:
+            q, qd, qdd = level_path.joint_motion(s, sd, sdd)
+            X[1:4], X[5:8], X[9:12] = q[:, 3:].T, qd[:, 3:].T, qdd[:, 3:].T
+            X[1:4, 0] = self.wrist_start
+        X[4:, 0] = X[4:, -1] = 0.0
+        X[0, -1] = 1.0
+        U = np.diff(X[8:12], axis=1) / (T / n)
+        lim = self.margin * np.array([self.scenario.limits.s_ddd_max_1_s3] + [self.scenario.limits.wrist_jerk_max_rad_s3] * 3)
+        U = np.clip(U, -lim[:, None], lim[:, None])
+        return self.nlp.pack(T, X, U)
+
+    def unpack(self, w: np.ndarray):
+        """t_nodes (n+1,), x_nodes (n+1, 12), u (n, 4) from a decision vector."""
+        T, X, U = self.nlp.unpack(w)
+        return node_times(T, self.n), X, U
+
+    # --- solving ----------------------------------------------------------------------------
+    def solve(self, mu: float | None = None, w0=None, lam=None, desc: str = "IPOPT") -> SolveReport:
+        """Run IPOPT (cold unless lam = (lam_x, lam_g) is given); keeps the solution in ``last``."""
+        mu = self.scenario.cups.mu if mu is None else mu
+        warm = lam is not None
+        solver, progress = self._solver(warm)
+        lbw, ubw, lbg, ubg, p = self.bounds(mu)
+        args = {"x0": np.clip(w0, lbw, ubw), "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg, "p": p}
+        if warm:
+            args["lam_x0"], args["lam_g0"] = lam
+        t0 = time.perf_counter()
+        progress.iterations = 0
+        with tqdm(total=self.options.max_iter, desc=desc, unit="it", disable=not self.options.progress,
+                  leave=False, mininterval=0.25) as bar:
+            progress.bar = bar
+            try:
+                sol = solver(**args)
+            finally:
+                progress.bar = None
+        wall = time.perf_counter() - t0
+        stats = solver.stats()
+        status = stats.get("return_status", "unknown")
+        w = np.array(sol["x"]).ravel()
+        self.last = {"w": w, "lam_x": np.array(sol["lam_x"]).ravel(), "lam_g": np.array(sol["lam_g"]).ravel(),
+                     "mu": mu, "status": status, "success": bool(stats.get("success", False))}
+        return SolveReport(status, self.last["success"], int(stats.get("iter_count", progress.iterations)), wall,
+                           float(w[0]))
+
+    def resolve(self, mu: float | None = None, desc: str = "IPOPT warm") -> SolveReport:
+        """Warm re-solve from the last solution (primal and dual), e.g. for another mu."""
+        if self.last is None:
+            raise PlanningError("resolve needs a previous solution; call solve first")
+        return self.solve(mu, self.last["w"], (self.last["lam_x"], self.last["lam_g"]), desc)
+
+    def trajectory(self, meta: dict | None = None) -> Trajectory:
+        """The last solution as a Trajectory on the plant's dense grid (tilt mode only)."""
+        t_nodes, x_nodes, u = self.unpack(self.last["w"])
+        if not self.options.tilt:
+            raise PlanningError("the level-tray OCP's wrist is a function of s; use dense_motion instead")
+        return Trajectory.from_nodes(self.model, self.path, t_nodes, x_nodes, u, self.scenario.plant.dt_s, meta)
+
+    def dense_motion(self):
+        """t, q, qd, qdd, x on the dense grid for the last solution (either mode)."""
+        t_nodes, x_nodes, u = self.unpack(self.last["w"])
+        from waiter_env.trajectory import sample_chain
+        dt = self.scenario.plant.dt_s
+        t = np.arange(int(np.floor(t_nodes[-1] / dt + 1e-9)) + 1) * dt
+        if t[-1] < t_nodes[-1] - 1e-12:
+            t = np.append(t, t_nodes[-1])
+        x = sample_chain(t_nodes, x_nodes, u, t)
+        if self.options.tilt:
+            q, qd, qdd = joint_trajectory(self.model, self.path, x)
+        else:
+            q, qd, qdd = (np.array(v).T for v in self.motion_function.map(len(t))(x.T))
+        return t, q, qd, qdd, x, (t_nodes, x_nodes, u)
+
+
+def _ratio_overshoot(ratios: dict, family: str, tolerance: float) -> np.ndarray:
+    """Per-row factor (<= 1) to tighten a family's node bounds by its dense-grid overshoot."""
+    r = np.atleast_1d(np.asarray(ratios[family], float))
+    return np.where(r > 1.0 + tolerance / 4, 1.0 / r, 1.0)
+
+
+def solve_with_refinement(ocp: WaiterOcp, w0: np.ndarray, mu: float | None = None) -> tuple[list[SolveReport], dict]:
+    """Cold solve, then tighten node bounds wherever the dense grid overshoots, re-solving warm."""
+    reports = [ocp.solve(mu, w0, desc="IPOPT")]
+    _raise_unless_success(reports[-1], ocp)
+    check = check_dense(ocp)
+    for k in range(ocp.options.refinements):
+        if check["max_ratio"] <= 1.0 + ocp.options.dense_tolerance / 4:
+            break
+        for family in ("joint_velocity", "wrist_acceleration", "torque", "non_slip"):
+            ocp.tighten[family] = ocp.tighten[family] * _ratio_overshoot(check["node_family_ratios"], family,
+                                                                        ocp.options.dense_tolerance)
+        reports.append(ocp.resolve(mu, desc=f"IPOPT refine {k + 1}"))
+        _raise_unless_success(reports[-1], ocp)
+        check = check_dense(ocp)
+    return reports, check
+
+
+def check_dense(ocp: WaiterOcp) -> dict:
+    """The dense-grid check of the last solution (see ``ocp_check.check_trajectory``)."""
+    t, q, qd, qdd, x, nodes = ocp.dense_motion()
+    return check_trajectory(ocp.scenario, ocp.model, t, q, qd, qdd, x, nodes[2], mu=ocp.last["mu"])
+
+
+def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
+    if not report.success:
+        mode = "tilting" if ocp.options.tilt else "level-tray"
+        raise PlanningError(f"IPOPT failed on the {mode} OCP: status {report.status} after "
+                            f"{report.iterations} iterations (t_e = {report.t_e:.4f} s)")
+
+
+def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None) -> Trajectory:
+    """Plan the time-optimal waiter motion for a scenario (paper Sect. 3).
+
+    Returns a Trajectory with the dense grid, tau_ff and ``meta`` (the plan.json content: scenario,
+    t_e, solver report, constraint ratios on the dense grid, active fraction, tilt, cup v_max and
+    a_max, and the t_e of the TOPP-RA level-tray baseline and of this OCP with the tray held level).
+
+    Raises:
+        PlanningError: unreachable path, infeasible limits or an IPOPT failure (names the status).
+    """
+    options = options or OcpOptions()
+    model = model or scenario.robot_model()
+    t_start = time.perf_counter()
+    try:
+        baseline, baseline_error = plan_level_tray(scenario, model), None
+    except BaselineError as exc:
+        baseline, baseline_error = None, str(exc)
+    try:
+        ocp = WaiterOcp(scenario, model, options)
+        reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
+        level = level_tray_ocp(scenario, model, options, baseline) if options.level_check else None
+        meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start)
+        meta["level_tray"]["toppra_error"] = baseline_error
+        return ocp.trajectory(meta)
+    except UnreachableError as exc:
+        raise PlanningError(f"unreachable path: {exc}") from None
+
+
+def level_tray_ocp(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None) -> dict:
+    """The same OCP with the tray held level (the check against TOPP-RA): t_e and status."""
+    ocp = WaiterOcp(scenario, model, replace(options, tilt=False))
+    reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
+    return {"t_e": reports[-1].t_e, "status": reports[-1].status,
+            "iterations": sum(r.iterations for r in reports), "wall_s": sum(r.wall_s for r in reports),
+            "constraint_ratio": check["constraint_ratio"]}
+
+
+def baseline_check(scenario: Scenario, model: RobotModel, baseline: LevelTrayPlan) -> dict:
+    """Dense-grid constraint ratios of the TOPP-RA level-tray motion (no jerk: TOPP-RA has none)."""
+    dt = scenario.plant.dt_s
+    t = np.append(np.arange(int(np.floor(baseline.t_e / dt)) + 1) * dt, baseline.t_e)
+    t = np.unique(t)
+    s, sd, sdd = baseline.sample(t)
+    q, qd, qdd = baseline.joint_trajectory(t)
+    x = np.zeros((len(t), X_DIM))
+    x[:, 0], x[:, 4], x[:, 8] = s, sd, sdd
+    return check_trajectory(scenario, model, t, q, qd, qdd, x, None)
+
+
+def plan_meta(scenario, ocp: WaiterOcp, reports, check, baseline: LevelTrayPlan | None, level: dict | None,
+              wall_s: float) -> dict:
+    """The plan.json content."""
+    last = reports[-1]
+    t_e = last.t_e
+    level = level or {"t_e": None, "status": "not run", "iterations": 0, "constraint_ratio": None}
+    toppra_t_e = baseline.t_e if baseline is not None else None
+    toppra_ratio = baseline_check(scenario, ocp.model, baseline)["constraint_ratio"] if baseline else None
+    return {
+        "scenario": scenario.to_dict(),
+        "t_e": t_e,
+        "solver": {"name": "ipopt", "interface": "casadi.nlpsol", "linear_solver": "mumps",
+                   "status": last.status, "success": last.success,
+                   "iterations": sum(r.iterations for r in reports),
+                   "solves": [{"status": r.status, "iterations": r.iterations, "wall_s": r.wall_s, "t_e": r.t_e}
+                              for r in reports],
+                   "ipopt_wall_s": sum(r.wall_s for r in reports), "build_s": ocp.build_s,
+                   "wall_s": wall_s},
+        "ocp": {"n_intervals": ocp.n, "k_jerk": ocp.k_jerk, "margin": ocp.margin,
+                "coulomb_smoothing_rad_s": ocp.options.coulomb_smoothing_rad_s,
+                "node_tightening": {k: v.tolist() for k, v in ocp.tighten.items()},
+                "boundary": "start fixed: path start, tray level, yaw in the arm plane, at rest; "
+                            "end: s = 1 at rest, tray normal vertical, yaw free"},
+        "constraint_ratio": check["constraint_ratio"],
+        "active_fraction": check["active_fraction"],
+        "tilt_max_deg": check["tilt_max_deg"],
+        "tilt_end_deg": check["tilt_end_deg"],
+        "cup_v_max_m_s": check["cup_v_max_m_s"],
+        "cup_a_max_m_s2": check["cup_a_max_m_s2"],
+        "paper": {"t_e": 1.35, "tilt_max_deg": 75.0, "cup_v_max_m_s": 6.2, "cup_a_max_m_s2": 27.0},
+        "level_tray": {"toppra_t_e": toppra_t_e, "toppra_wall_s": baseline.solve_s if baseline else None,
+                       "toppra_constraint_ratio": toppra_ratio,
+                       "ocp_t_e": level["t_e"], "ocp_status": level["status"],
+                       "ocp_iterations": level["iterations"], "ocp_constraint_ratio": level["constraint_ratio"],
+                       "ocp_vs_toppra": _relative(level["t_e"], toppra_t_e),
+                       "time_gained_by_tilting_s": None if toppra_t_e is None else toppra_t_e - t_e,
+                       "time_gained_by_tilting": None if toppra_t_e is None else 1.0 - t_e / toppra_t_e},
+    }
+
+
+def _relative(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a / b - 1.0

@@ -1,0 +1,109 @@
+"""The paper's Figs. 4-10 for a planned trajectory, as PNG files (matplotlib, Agg backend).
+
+plan_velocities.png (Fig. 4), plan_torques.png (Fig. 5), plan_cups.png (Figs. 6-9),
+plan_path_wrist.png (Fig. 10), plus plan_tilt.png (the tray's tilt from vertical).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from waiter_env.atomic import atomic_path  # noqa: E402
+from waiter_env.model import RobotModel  # noqa: E402
+from waiter_env.scenario import Scenario  # noqa: E402
+from waiter_env.trajectory import Trajectory  # noqa: E402
+
+from .ocp_check import cup_motion  # noqa: E402
+
+
+def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: str | Path) -> list[Path]:
+    """Write the plan figures into out_dir; returns their paths."""
+    out_dir = Path(out_dir)
+    lim, margin = scenario.limits, scenario.limits.margin
+    t = traj.t
+    x = traj.states()
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for j in range(6):
+        ax.plot(t, traj.qd[:, j] / lim.qd_max_rad_s[j], label=f"$\\dot q_{j + 1}$")
+    ax.plot(t, x[:, 4] / max(np.abs(x[:, 4]).max(), 1e-12), "k--", label="$\\dot s$ / max")
+    _limits(ax, margin)
+    _finish(ax, "joint velocities / $\\dot q_{max}$ (Fig. 4)", "normalized")
+    paths.append(_save(fig, out_dir / "plan_velocities.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for j in range(6):
+        ax.plot(t, traj.tau_ff[:, j] / lim.tau_max_nm[j], label=f"$Q_{{M{j + 1}}}$")
+    _limits(ax, margin)
+    _finish(ax, "motor torques / $Q_{M,max}$ (Fig. 5)", "normalized")
+    paths.append(_save(fig, out_dir / "plan_torques.png"))
+
+    forces = np.array([model.cup_specific_forces(*k) for k in zip(traj.q, traj.qd, traj.qdd)])
+    n_cups = forces.shape[1]
+    fig, axes = plt.subplots(n_cups, 1, figsize=(8, 2.2 * n_cups), sharex=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(t, np.hypot(forces[:, i, 0], forces[:, i, 1]), label=f"$a_{{T,{i + 1}}}$")
+        ax.plot(t, margin * scenario.cups.mu * forces[:, i, 2], "r--", label="0.9 $\\mu\\, a_z$")
+        ax.plot(t, scenario.cups.mu * forces[:, i, 2], "r:", lw=0.8, label="$\\mu\\, a_z$")
+        ax.set_ylabel("m/s$^2$")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_title("cup tangential acceleration against the friction limit (Figs. 6-9)")
+    np.atleast_1d(axes)[-1].set_xlabel("t in s")
+    paths.append(_save(fig, out_dir / "plan_cups.png"))
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    axes[0].plot(t, x[:, 0], "k", label="s")
+    axes[0].set_ylabel("s")
+    for j in range(3):
+        axes[1].plot(t, np.degrees(x[:, 1 + j]), label=f"$q_{j + 4}$")
+    axes[1].set_ylabel("deg")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[0].set_title("path parameter and wrist angles (Fig. 10)")
+    axes[1].set_xlabel("t in s")
+    paths.append(_save(fig, out_dir / "plan_path_wrist.png"))
+
+    speed, accel, tilt = cup_motion(model, traj.q, traj.qd, traj.qdd)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, np.degrees(tilt), "k", label="tilt of the tray normal")
+    ax.set_ylabel("deg")
+    ax2 = ax.twinx()
+    ax2.plot(t, speed.max(1), "b", lw=0.8, label="max cup speed, m/s")
+    ax2.plot(t, accel.max(1) / 10, "g", lw=0.8, label="max cup acceleration / 10, m/s$^2$")
+    ax.legend(loc="upper left", fontsize=8)
+    ax2.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("t in s")
+    ax.grid(alpha=0.3)
+    ax.set_title("tray tilt and cup motion")
+    paths.append(_save(fig, out_dir / "plan_tilt.png"))
+    return paths
+
+
+def _limits(ax, margin: float) -> None:
+    for v in (margin, -margin):
+        ax.axhline(v, color="r", ls="--", lw=0.8)
+    for v in (1.0, -1.0):
+        ax.axhline(v, color="r", ls=":", lw=0.8)
+
+
+def _finish(ax, title: str, ylabel: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("t in s")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, ncol=4)
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+    return path

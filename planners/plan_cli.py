@@ -1,0 +1,72 @@
+"""`waiter plan`: the time-optimal waiter trajectory (paper Sect. 3) with its TOPP-RA baseline."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from waiter_env.errors import WaiterError
+from waiter_env.scenario import PAPER_SCENARIO, load_scenario
+
+
+class PlanOptionError(WaiterError, ValueError):
+    """A `waiter plan` option is out of range."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "plan", help="plan the time-optimal waiter motion (CasADi + IPOPT) and its level-tray baseline",
+        description="Solve the paper's OCP (eqs. 20-33) by direct multiple shooting and write the trajectory "
+                    "file (plan.npz + plan.json) and the plots of Figs. 4-10 into --out.",
+        epilog="example: waiter plan --out logs/plan --model logs/identified.json")
+    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+    p.add_argument("--model", default=None, help="identified model (identified.json); default: nominal URDF model")
+    p.add_argument("--out", type=Path, default=Path("logs/plan"), help="output folder (default logs/plan)")
+    p.add_argument("--mu", type=float, default=None, help="cup friction coefficient (default: the scenario's)")
+    p.add_argument("--intervals", type=int, default=None, help="shooting intervals (default: the scenario's, 250)")
+    p.add_argument("--no-level-check", action="store_true",
+                   help="skip the level-tray OCP that checks the TOPP-RA baseline")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
+    p.set_defaults(func=cmd_plan)
+
+
+def cmd_plan(args) -> int:
+    from waiter_env.identified import identified_model
+
+    from .ocp import OcpOptions, plan
+    from .ocp_plots import plot_plan
+
+    scenario = load_scenario(args.scenario)
+    if args.mu is not None:
+        if not args.mu > 0:
+            raise PlanOptionError(f"--mu must be > 0, got {args.mu}")
+        scenario = scenario.replace(cups__mu=args.mu)
+    if args.intervals is not None and args.intervals < 2:
+        raise PlanOptionError(f"--intervals must be >= 2, got {args.intervals}")
+    nominal = scenario.robot_model()
+    model = identified_model(nominal, args.model) if args.model else nominal
+    options = OcpOptions(n_intervals=args.intervals, level_check=not args.no_level_check)
+    traj = plan(scenario, model, options)
+    traj.meta["model"] = str(args.model) if args.model else "nominal"
+    out = Path(args.out)
+    traj.save(out / "plan.npz")
+    if not args.no_plots:
+        plot_plan(traj, scenario, model, out)
+    print(summary(traj.meta, out))
+    return 0
+
+
+def summary(meta: dict, out: Path) -> str:
+    """A few lines: t_e against the baselines, the worst constraint ratios and the paper's figures."""
+    r, lv = meta["constraint_ratio"], meta["level_tray"]
+    lines = [f"plan: {out / 'plan.npz'}  t_e = {meta['t_e']:.4f} s  ({meta['solver']['status']}, "
+             f"{meta['solver']['iterations']} IPOPT iterations, {meta['solver']['wall_s']:.1f} s)"]
+    if lv.get("toppra_t_e") is not None:
+        ocp_level = f"{lv['ocp_t_e']:.4f} s" if lv.get("ocp_t_e") is not None else "not run"
+        lines.append(f"level tray: TOPP-RA t_e = {lv['toppra_t_e']:.4f} s, level OCP t_e = {ocp_level}; "
+                     f"tilting gains {lv['time_gained_by_tilting_s']:.3f} s ({lv['time_gained_by_tilting']:.1%})")
+    lines.append("constraint ratios (dense grid, 90 % limits): " + ", ".join(
+        f"{k} {r[k]:.4f}" for k in ("joint_velocity", "torque", "non_slip", "acceleration", "jerk") if k in r))
+    lines.append(f"active {meta['active_fraction']:.1%} of the motion; tilt max {meta['tilt_max_deg']:.1f} deg "
+                 f"(paper 75), cup v_max {meta['cup_v_max_m_s']:.2f} m/s (6.2), a_max {meta['cup_a_max_m_s2']:.1f} "
+                 f"m/s^2 (27), t_e paper 1.35 s")
+    return "\n".join(lines)
