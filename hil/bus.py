@@ -14,12 +14,14 @@ can be chosen by ``BusConfig``.
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import can
 import canopen
+from can.interfaces.virtual import VirtualBus
 
 from waiter_env.atomic import atomic_path
 from waiter_env.errors import WaiterError
@@ -56,12 +58,32 @@ class BusConfig:
         return self.interface == "virtual"
 
 
+class FlatCopyVirtualBus(VirtualBus):
+    """python-can's virtual bus, which hands each receiver a copy of the frame: made here with the
+    Message constructor instead of ``copy.deepcopy`` (a Message holds scalars and its data bytes,
+    so the copy is the same, at a fifth of the cost; it was a third of a lock-step cycle)."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            bus_queue.put(can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
+                                      is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                      is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
+                                      data=msg.data, is_fd=msg.is_fd, is_rx=bus_queue is not self.queue,
+                                      bitrate_switch=msg.bitrate_switch,
+                                      error_state_indicator=msg.error_state_indicator),
+                          block=True, timeout=timeout)
+
+
 def open_bus(config: BusConfig, channel: str) -> can.BusABC:
     """One python-can bus on ``channel``; a failure is a one-line BusConfigError."""
-    kwargs = {"interface": config.interface, "channel": channel}
     if config.is_virtual:
-        kwargs["preserve_timestamps"] = True
-    elif config.timing.fd:
+        return FlatCopyVirtualBus(channel=channel, preserve_timestamps=True)
+    kwargs = {"interface": config.interface, "channel": channel}
+    if config.timing.fd:
         kwargs["fd"] = True
     try:
         return can.Bus(**kwargs)
@@ -229,14 +251,17 @@ class Link:
     def _pump_virtual(self) -> None:
         # the virtual bus delivers in send(): the frames waiting on each bus are counted exactly
         pending, buses, handlers, off = self._pending, self.buses, self.handlers, self.bus_off
-        while True:
-            side = next((s for s, n in pending.items() if n), None)
-            if side is None:
-                return
-            pending[side] -= 1
-            msg = buses[side].recv(0.0)
-            if msg is not None and side not in off and not msg.is_error_frame:
-                handlers[side](msg)
+        busy = True
+        while busy:
+            busy = False
+            for side, n in pending.items():
+                if n:
+                    busy = True
+                    pending[side] = n - 1
+                    msg = buses[side].recv(0.0)
+                    if msg is not None and side not in off and not msg.is_error_frame:
+                        handlers[side](msg)
+                    break
 
     def _pump_polling(self) -> None:
         timeout = self.config.recv_timeout_s

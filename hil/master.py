@@ -120,7 +120,8 @@ class Master:
             node.setup_402_state_machine(read_pdos=False)
             node.emcy.add_callback(lambda e, n=node.id: self._on_emcy(n, e))
             node.nmt.add_heartbeat_callback(lambda state, j=j: self._on_heartbeat(j))
-            node.tpdo[2].add_callback(lambda pdo, j=j: self._on_feedback(j, pdo))
+            # the feedback TPDO is decoded here (a struct per cycle); BaseNode402 only needs TPDO1
+            node.tpdo[2].callbacks = [lambda pdo, j=j: self._on_feedback(j, pdo)]
             rp2, rp3 = node.rpdo[2], node.rpdo[3]
             (_, pos, o_pos), (_, vel, o_vel) = pdo_codec(rp2)
             (_, tau, o_tau), = pdo_codec(rp3)
