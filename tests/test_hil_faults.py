@@ -123,3 +123,46 @@ def test_bad_fault_specs_are_one_line_errors():
         parse_fault_specs(["explode:0x301"])
     with pytest.raises(FaultSpecError, match="cannot parse fault spec 'drive:x@1'"):
         parse_fault_specs(["drive:x@1"])
+
+
+def test_sync_loss_with_fault_reaction_setting_faults_every_drive(scenario, plan):
+    from hil.master import DriveSettings
+    config = HilConfig(faults=parse_fault_specs(["bus-off@0.1"]), settle_s=0.06,
+                       settings=DriveSettings(loss_reaction=1))
+    rig = make_rig(scenario, plan.q[0], config)
+    rig.run_plan(plan)
+    assert all(d.sm.state == "FAULT" and d.error_code == 0x8250 for d in rig.station.drives)
+    rig.close()
+
+
+def test_quick_stop_decelerates_at_0x6085(scenario):
+    """Joint 6 turning at 2 rad/s is quick-stopped by the master: it slows at 0x6085 = 40 rad/s^2."""
+    from hil.master import DriveSettings
+    from waiter_env.plant import default_start
+    q0 = default_start(scenario)
+    rig = make_rig(scenario, q0, HilConfig(settings=DriveSettings(quick_stop_decel_rad_s2=40.0)))
+    model = scenario.robot_model()
+    w, T = 2.0, rig.config.bus.cycle_s
+
+    def setpoint(t):  # accelerate smoothly to w within 0.1 s, then turn at w
+        q = q0.copy()
+        q[5] += w * (t - 0.05) if t > 0.1 else w * t**2 / 0.2
+        qd = np.zeros(6)
+        qd[5] = w if t > 0.1 else w * t / 0.1
+        return q, qd, model.inverse_dynamics(q, qd, np.zeros(6))
+
+    rig.start(setpoint(0.0), setpoint(T))
+    for j in range(100):
+        rig.cycle(setpoint((j + 2) * T))
+    assert abs(rig.plant.qd[5] - w) < 0.05
+    rig.master.nodes[5].controlword = 0x02  # quick stop
+    qd = []
+    for j in range(40):
+        rig.cycle(setpoint((j + 102) * T))
+        qd.append(rig.plant.qd[5])
+    qd = np.array(qd)
+    moving = qd > 0.2 * w
+    slope = np.polyfit(np.arange(len(qd))[moving] * T, qd[moving], 1)[0]
+    assert slope == pytest.approx(-40.0, rel=0.1)
+    assert rig.station.by_id[6].sm.state == "SWITCH ON DISABLED" and abs(qd[-1]) < 0.05
+    rig.close()
