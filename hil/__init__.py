@@ -1,1 +1,20 @@
-"""hil: the drive interface - CiA 402 drive emulators, the CANopen master, buses and replay."""
+"""The drive interface (DESIGN.md, "Drive interface"): CiA 402 drive emulators on a CAN bus.
+
+Modules, one job each:
+
+- ``busload``: wire time of a bus cycle (classic CAN with worst-case stuffing, CAN FD); refuses
+  a cycle its frames do not fit, warns above 70 %.
+- ``bus``: python-can buses (virtual by default) and the ``Link`` that dispatches frames
+  synchronously between the master and the drive station, with fault injection and recording.
+- ``cia402``: the drive side of the CiA 402 state machine.
+- ``drive``: the drive emulator (``canopen.LocalNode`` from ``drive402.eds``), its 400 us loop,
+  faults and EMCY; ``DriveStation`` hosts six of them and checks every frame.
+- ``master``: canopen's ``Network`` + ``BaseNode402`` + ``SyncProducer``: SDO configuration,
+  state machine, cyclic setpoints and feedback.
+- ``runner``: lock-step (and wall-clock paced) cycles of bus, drives and plant.
+- ``replay``: a plan or a CAN log through the drives, with the trace, hil.json and the log.
+- ``faults``: dropped, delayed, duplicated, corrupted frames; drive faults; master bus-off.
+- ``safety``: setpoint limits before anything is sent.
+- ``backend``: the WaiterEnv backend "hil".
+- ``cli``: ``waiter hil replay | replay-log | busload``.
+"""

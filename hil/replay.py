@@ -108,7 +108,7 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
                 plan_path: str | None = None, gains=None, progress: bool = True) -> ReplayResult:
     """Stream ``plan`` over the bus; write the trace, hil.json and the CAN log to ``out_dir``."""
     out_dir = Path(out_dir)
-    log_path = Path(can_log) if can_log else out_dir / "hil.log"
+    log_path = _log_path(can_log, out_dir)
     model = scenario.robot_model(friction=False)
     check_plan(plan, model, scenario.limits.tau_max_nm, scenario.limits.qd_max_rad_s)
     with warnings.catch_warnings(record=True) as caught:
@@ -133,6 +133,15 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
     finally:
         rig.close()
     return ReplayResult(out_dir, summary, trace)
+
+
+def _log_path(can_log: str | None, out_dir: Path) -> Path:
+    from .bus import LOG_SUFFIXES, BusConfigError
+
+    path = Path(can_log) if can_log else out_dir / "hil.log"
+    if path.suffix not in LOG_SUFFIXES:
+        raise BusConfigError(f"CAN log {path}: unsupported suffix {path.suffix!r} (use {', '.join(LOG_SUFFIXES)})")
+    return path
 
 
 def read_log(path: str | Path) -> list[can.Message]:
@@ -179,7 +188,7 @@ def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=
         rig.jitter_s = lateness
         summary = summarize(rig, rig.trace.arrays(), time.perf_counter() - t0,
                             {"replayed_log": str(log_file), "replayed_frames": len(frames)})
-        trace = write_outputs(rig, out_dir, Path(can_log) if can_log else out_dir / "hil.log", summary)
+        trace = write_outputs(rig, out_dir, _log_path(can_log, out_dir), summary)
     finally:
         rig.close()
     return ReplayResult(out_dir, summary, trace)
