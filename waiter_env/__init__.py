@@ -1,4 +1,14 @@
-"""waiter_env: the world of the waiter problem - robot model, path, plant, control and the env."""
+"""waiter_env: the world of the waiter problem - robot model, path, plant, control and the env.
+
+Importing it registers the Gymnasium environment ``waiter_env/Waiter-v0`` (waiter_env.env).
+"""
+import gymnasium as _gym
+
 from .scenario import PAPER_SCENARIO, Scenario, load_scenario
 
-__all__ = ["PAPER_SCENARIO", "Scenario", "load_scenario"]
+ENV_ID = "waiter_env/Waiter-v0"
+
+if ENV_ID not in _gym.registry:
+    _gym.register(id=ENV_ID, entry_point="waiter_env.env:WaiterEnv", max_episode_steps=400)
+
+__all__ = ["ENV_ID", "PAPER_SCENARIO", "Scenario", "load_scenario"]

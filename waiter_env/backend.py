@@ -1,0 +1,109 @@
+"""The "sim" backend: the PyBullet plant under the cascaded PD, block by block (protocols.Backend)."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+from .control import CascadedPD, CascadedPDGains, default_gains
+from .errors import BackendError
+from .plant import MeasurementNoise, Plant, PlantConfig
+from .protocols import BackendState, StepBlock
+from .scenario import Scenario
+
+
+def require_display() -> None:
+    """PyBullet's GUI blocks forever without a display: refuse it with a clear error instead."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise BackendError("the GUI (render_mode 'human') needs a display and DISPLAY is not set; "
+                           "use render_mode 'rgb_array' on a headless machine")
+
+
+class SimBackend:
+    """The simulated plant driven at 400 us by feed-forward plus ``CascadedPD`` feedback.
+
+    Args:
+        scenario: the scenario the plant is built from.
+        gains: feedback gains (default: ``control.default_gains`` at q0).
+        q0: (6,) start joints rad (default: the path start with a level tray).
+        gui, with_cups, noise, solver_iterations: ``PlantConfig`` options.
+    """
+
+    def __init__(self, scenario: Scenario, gains: CascadedPDGains | None = None, q0=None,
+                 gui: bool = False, with_cups: bool = True, noise: MeasurementNoise | None = None,
+                 solver_iterations: int = 50):
+        if gui:
+            require_display()
+        config = PlantConfig(gui=gui, with_cups=with_cups, noise=noise, solver_iterations=solver_iterations)
+        self.plant = Plant(scenario, config, q0)
+        self.dt_s = self.plant.dt_s
+        self.n_cups = len(self.plant.cups.ids)
+        if gains is None:
+            gains = default_gains(scenario.robot_model(friction=False), self.plant.q0, self.dt_s)
+        self.pd = CascadedPD(gains, self.dt_s)
+        self._exact = noise is None
+        self.saturated_steps = 0
+
+    def reset(self, seed: int | None = None, q0=None) -> None:
+        self.plant.reset(seed=seed, q0=q0)
+        self.pd.reset()
+        self.saturated_steps = 0
+
+    def _measured(self) -> tuple[np.ndarray, np.ndarray]:
+        plant = self.plant
+        if self._exact:
+            return plant._q, plant._qd
+        return plant.measured_q(), plant._qd
+
+    def track(self, q_ref, qd_ref, tau_ff) -> StepBlock:
+        """k inner steps of tau_ff[i] + cascaded PD towards (q_ref[i], qd_ref[i]); arrays (k, 6)."""
+        k = len(q_ref)
+        out_q, out_qd, out_tau = np.empty((k, 6)), np.empty((k, 6)), np.empty((k, 6))
+        plant, torque = self.plant, self.pd.torque
+        for i in range(k):
+            q, qd = self._measured()
+            plant.step(tau_ff[i] + torque(q_ref[i], qd_ref[i], q, qd))
+            out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
+        return self._block(out_q, out_qd, out_tau)
+
+    def apply_torque(self, tau, n_steps: int) -> StepBlock:
+        """Hold tau (6,) N m for n_steps inner steps, without feedback."""
+        out_q, out_qd = np.empty((n_steps, 6)), np.empty((n_steps, 6))
+        plant = self.plant
+        for i in range(n_steps):
+            plant.step(tau)
+            out_q[i], out_qd[i] = plant._q, plant._qd
+        return self._block(out_q, out_qd, np.broadcast_to(plant.tau_applied_nm, (n_steps, 6)).copy())
+
+    def _block(self, q, qd, tau) -> StepBlock:
+        saturated = np.abs(tau) >= self.plant.tau_max_nm
+        self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
+        return StepBlock(q, qd, tau, saturated)
+
+    def state(self) -> BackendState:
+        plant = self.plant
+        q, qd = self._measured()
+        if self.n_cups:
+            pos = plant.cup_positions_E()
+            slip = np.linalg.norm(pos - plant._cups_start_E, axis=1)
+            fell = (pos[:, 2] < 0.0) | (np.abs(pos[:, 2] - plant._cups_start_E[:, 2]) > plant.scenario.cups.height_m)
+        else:
+            pos, slip, fell = np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+        return BackendState(plant.t_s, q.copy(), qd.copy(), plant.tau_applied_nm.copy(), pos, slip, fell,
+                            self.saturated_steps)
+
+    def render(self, width: int = 480, height: int = 360) -> np.ndarray:
+        return self.plant.render(width, height)
+
+    def info(self) -> dict:
+        return {"backend": "sim", "dt_s": self.dt_s, "steps": self.plant.steps}
+
+    def close(self) -> None:
+        self.plant.close()
+
+    def __enter__(self) -> "SimBackend":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

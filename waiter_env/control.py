@@ -1,0 +1,174 @@
+"""Model-based joint control at the plant's 400 us: feed-forward (eq. 11) plus cascaded PD.
+
+The feed-forward is the motor torque the model predicts for the desired motion,
+Q_M,ff = Theta_B(q_d, qd_d, qdd_d) p_B (eq. 11), from the identified or the nominal model.
+The feedback is the drives' classic cascade: a position loop (P) turns the position error into a
+velocity command, and a velocity loop (P, optionally with an integral) turns the velocity error
+into torque. With a P velocity loop the cascade is a PD law, tau = kv (e_v + kp e_q).
+
+Gains scale with each joint's inertia M_ii, so that every joint gets the same closed-loop
+bandwidth omega: kv = 2 zeta omega M_ii, kp = omega / (2 zeta), i.e. a stiffness M_ii omega^2.
+The explicit (one step late) velocity loop is stable only while kv dt / M_ii < 2.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import WaiterError
+from .model import RobotModel
+
+DEFAULT_BANDWIDTH_RAD_S = 150.0
+DEFAULT_DAMPING = 1.0
+FEEDFORWARD_KINDS = ("identified", "nominal", "none")
+
+
+class ControlError(WaiterError, ValueError):
+    """Gains that make the loop unstable, or a feed-forward that cannot be built."""
+
+
+@dataclass(frozen=True)
+class CascadedPDGains:
+    """Per-joint gains of the cascaded PD (arrays of one entry per axis).
+
+    Attributes:
+        kp_pos_1_s: position loop, velocity command per position error, 1/s.
+        kv_nm_s_rad: velocity loop proportional gain, N m s/rad.
+        ki_vel_nm_rad: velocity loop integral gain, N m/rad (0: pure cascaded PD).
+        integral_limit_nm: bound of the integral term's torque (anti-windup), N m.
+        inertia_kg_m2: the M_ii the gains were designed for (for the stability check), kg m^2.
+    """
+
+    kp_pos_1_s: np.ndarray
+    kv_nm_s_rad: np.ndarray
+    ki_vel_nm_rad: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    integral_limit_nm: np.ndarray = field(default_factory=lambda: np.full(6, np.inf))
+    inertia_kg_m2: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = np.size(self.kp_pos_1_s)
+        for name in ("kp_pos_1_s", "kv_nm_s_rad", "ki_vel_nm_rad", "integral_limit_nm", "inertia_kg_m2"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = np.broadcast_to(np.asarray(value, float), (n,)).copy()
+            if np.any(~np.isfinite(arr) & (name != "integral_limit_nm")) or np.any(arr < 0):
+                raise ControlError(f"gain {name} must be finite and >= 0, got {arr.tolist()}")
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def from_inertia(cls, inertia_kg_m2, bandwidth_rad_s=DEFAULT_BANDWIDTH_RAD_S,
+                     damping: float = DEFAULT_DAMPING, integral_ratio: float = 0.0) -> "CascadedPDGains":
+        """Gains for a closed-loop bandwidth omega (rad/s, scalar or per joint) and damping zeta.
+
+        ``integral_ratio`` r > 0 adds a velocity integral with corner r*omega (ki = r omega kv).
+        """
+        m = np.asarray(inertia_kg_m2, float)
+        w = np.broadcast_to(np.asarray(bandwidth_rad_s, float), m.shape)
+        kv = 2.0 * damping * w * m
+        return cls(kp_pos_1_s=w / (2.0 * damping), kv_nm_s_rad=kv,
+                   ki_vel_nm_rad=integral_ratio * w * kv, inertia_kg_m2=m)
+
+    @classmethod
+    def for_model(cls, model: RobotModel, q, **kwargs) -> "CascadedPDGains":
+        """Gains from the joint-space inertia diagonal M_ii(q) of ``model`` (``from_inertia`` kwargs)."""
+        m_ii = np.diag(pin.crba(model.model, model.data, np.asarray(q, float))).copy()
+        return cls.from_inertia(m_ii, **kwargs)
+
+    @property
+    def stiffness_nm_rad(self) -> np.ndarray:
+        """Equivalent position stiffness kv * kp, N m/rad."""
+        return self.kv_nm_s_rad * self.kp_pos_1_s
+
+    def axis(self, j: int) -> "CascadedPDGains":
+        """The gains of joint j alone (arrays of length 1), e.g. for one drive."""
+        pick = lambda a: None if a is None else a[j:j + 1]
+        return CascadedPDGains(pick(self.kp_pos_1_s), pick(self.kv_nm_s_rad), pick(self.ki_vel_nm_rad),
+                               pick(self.integral_limit_nm), pick(self.inertia_kg_m2))
+
+    def scaled(self, factor: float) -> "CascadedPDGains":
+        """The same loop shape with every torque gain multiplied by factor."""
+        return replace(self, kv_nm_s_rad=self.kv_nm_s_rad * factor, ki_vel_nm_rad=self.ki_vel_nm_rad * factor)
+
+    def check_stable(self, dt_s: float) -> None:
+        """Raise ControlError if the discrete loop at dt_s is unstable (kv dt / M_ii >= 2)."""
+        if self.inertia_kg_m2 is None:
+            return
+        ratio = self.kv_nm_s_rad * dt_s / self.inertia_kg_m2
+        bad = np.flatnonzero(ratio >= 2.0)
+        if bad.size:
+            j = int(bad[0])
+            raise ControlError(f"joint {j + 1}: kv dt / M_ii = {ratio[j]:.2f} >= 2 (kv = "
+                               f"{self.kv_nm_s_rad[j]:.3g} N m s/rad, M_ii = {self.inertia_kg_m2[j]:.3g} "
+                               f"kg m^2, dt = {dt_s} s): the velocity loop would be unstable")
+
+
+def default_gains(model: RobotModel, q0, dt_s: float) -> CascadedPDGains:
+    """The defaults: bandwidth 150 rad/s, critically damped, at the inertia of q0; checked at dt_s."""
+    gains = CascadedPDGains.for_model(model, q0)
+    gains.check_stable(dt_s)
+    return gains
+
+
+class CascadedPD:
+    """The cascaded PD law, vectorised over axes; one call per control period dt_s.
+
+    ``torque(q_ref, qd_ref, q, qd)`` (arrays of the gains' length) returns the feedback torque
+    kv (qd_ref + kp (q_ref - q) - qd) + integral, N m. The integral (if ki > 0) accumulates the
+    velocity-loop error times dt_s and is clamped at +-integral_limit_nm.
+    """
+
+    def __init__(self, gains: CascadedPDGains, dt_s: float):
+        gains.check_stable(dt_s)
+        self.gains = gains
+        self.dt_s = float(dt_s)
+        self._kp, self._kv, self._ki = gains.kp_pos_1_s, gains.kv_nm_s_rad, gains.ki_vel_nm_rad
+        self._lim = gains.integral_limit_nm
+        self._use_integral = bool(np.any(self._ki > 0))
+        self.integral_nm = np.zeros_like(self._kp)
+
+    def reset(self) -> None:
+        self.integral_nm = np.zeros_like(self._kp)
+
+    def torque(self, q_ref, qd_ref, q, qd) -> np.ndarray:
+        e_v = qd_ref + self._kp * (q_ref - q) - qd
+        if not self._use_integral:
+            return self._kv * e_v
+        self.integral_nm = np.clip(self.integral_nm + self._ki * e_v * self.dt_s, -self._lim, self._lim)
+        return self._kv * e_v + self.integral_nm
+
+
+class FeedForward:
+    """Motor torques for a desired motion from a model, eq. (11); ``model=None`` gives zeros.
+
+    For the identified model the rnea of its standard-equivalent parameters plus friction equals
+    Theta(q, qd, qdd) @ pi exactly (the regressor is linear in pi), and is faster to evaluate.
+    """
+
+    def __init__(self, model: RobotModel | None):
+        self.model = model
+
+    def torque(self, q, qd, qdd) -> np.ndarray:
+        """(k, 6) N m for desired (k, 6) q rad, qd rad/s, qdd rad/s^2."""
+        q, qd, qdd = (np.atleast_2d(np.asarray(a, float)) for a in (q, qd, qdd))
+        if self.model is None:
+            return np.zeros_like(q)
+        m, d = self.model.model, self.model.data
+        tau = np.array([pin.rnea(m, d, *k) for k in zip(q, qd, qdd)])
+        return tau + self.model.friction.torque(qd)
+
+
+def feedforward_model(nominal: RobotModel, kind: str, identified_path=None) -> RobotModel | None:
+    """The model behind the feed-forward ``kind`` ("identified", "nominal" or "none")."""
+    if kind not in FEEDFORWARD_KINDS:
+        raise ControlError(f"unknown feed-forward {kind!r} (known: {', '.join(FEEDFORWARD_KINDS)})")
+    if kind == "none":
+        return None
+    if kind == "nominal":
+        return nominal
+    if identified_path is None:
+        raise ControlError("feed-forward 'identified' needs an identified model file (--model)")
+    from .identified import identified_model
+    return identified_model(nominal, identified_path)
