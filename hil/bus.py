@@ -14,6 +14,7 @@ can be chosen by ``BusConfig``.
 from __future__ import annotations
 
 import os
+import queue
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +77,13 @@ class FlatCopyVirtualBus(VirtualBus):
                                       bitrate_switch=msg.bitrate_switch,
                                       error_state_indicator=msg.error_state_indicator),
                           block=True, timeout=timeout)
+
+    def take(self) -> can.Message | None:
+        """The next received frame without waiting (the link counts what is pending), or None."""
+        try:
+            return self.queue.get_nowait()
+        except queue.Empty:
+            return None
 
 
 def open_bus(config: BusConfig, channel: str) -> can.BusABC:
@@ -258,7 +266,7 @@ class Link:
                 if n:
                     busy = True
                     pending[side] = n - 1
-                    msg = buses[side].recv(0.0)
+                    msg = buses[side].take()
                     if msg is not None and side not in off and not msg.is_error_frame:
                         handlers[side](msg)
                     break

@@ -583,6 +583,7 @@ class DriveStation:
         self.network.bus = link.attach("drives", self.on_frame)
         self.drives = [DriveEmulator(n, self.network, dt_s, float(q), clock) for n, q in zip(node_ids, q0_rad)]
         self.by_id = {d.id: d for d in self.drives}
+        self._routes: dict = {}
 
     def boot(self) -> None:
         for d in self.drives:
@@ -604,7 +605,15 @@ class DriveStation:
         return None
 
     def on_frame(self, msg: can.Message) -> None:
-        owners = self._owners(msg.arbitration_id)
+        cid = msg.arbitration_id
+        owners = self._routes.get(cid, False)
+        if owners is False:
+            owners = self._routes[cid] = self._owners(cid)
+        if cid == NMT_COB_ID:  # the drives reload their PDO maps on NMT commands
+            self._routes = {}
+        self._deliver(msg, owners)
+
+    def _deliver(self, msg: can.Message, owners) -> None:
         if owners is None or msg.is_remote_frame:
             for d in self.drives:
                 d.counters.unknown_cob_id += 1
