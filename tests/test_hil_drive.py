@@ -92,3 +92,24 @@ def test_no_drive_is_enabled_on_a_real_bus_without_real_bus(rig):
     with pytest.raises(MasterError, match="without --real-bus"):
         rig.master.enable()
     assert all(d.sm.state == "SWITCH ON DISABLED" for d in rig.station.drives)
+
+
+def test_csv_mode_follows_the_target_velocity_and_heartbeats_flow(rig):
+    """Joint 6 in CSV (0x6060 = 9 by SDO) with 0x60FF = 0.5 rad/s and the friction feed-forward
+    as torque offset: the velocity loop holds the speed."""
+    q0 = rig.plant.q
+    w = np.array([0, 0, 0, 0, 0, 0.5])
+    tau0 = rig.scenario.robot_model().inverse_dynamics(q0, w, np.zeros(6))
+    rig.master.configure(rig.gains)
+    zero = np.zeros(6)
+    rig.master.send_setpoints(q0, zero, tau0)
+    rig.master.enable()
+    node = rig.master.nodes[5]
+    node.sdo[0x6060].raw = 9
+    node.sdo[0x60FF].raw = 500000  # 0.5 rad/s in 1e-6 rad/s
+    for _ in range(150):  # 0.3 s
+        rig.cycle((q0, zero, tau0))
+    assert node.sdo[0x6061].raw == 9
+    assert rig.plant.qd[5] == pytest.approx(0.5, abs=0.01)
+    assert abs(rig.plant.qd[4]) < 1e-3  # the CSP axes hold still
+    assert np.all(rig.master.heartbeats >= 2)  # 0x1017 = 100 ms: the producers run on the link's clock
