@@ -51,6 +51,7 @@ class HilBackend:
             warnings.simplefilter("ignore", BusLoadWarning)
             self.rig = HilRig(self.scenario, self.config, self.plant.q, gains=self._gains, plant=self.plant)
         self._phase = 0
+        self._last_qd = None
         self._started = False
         self._mode = cia402.MODE_CSP
         self.saturated_steps = 0
@@ -60,7 +61,11 @@ class HilBackend:
         """k inner steps towards the rows of (q_ref, qd_ref, tau_ff) (k, 6), sent once per bus cycle."""
         q_ref, qd_ref, tau_ff = (np.atleast_2d(np.asarray(a, float)) for a in (q_ref, qd_ref, tau_ff))
         self._set_mode(cia402.MODE_CSP)
-        return self._run(len(q_ref), lambda i: self._knot(q_ref, qd_ref, tau_ff, i))
+        if self._last_qd is None:
+            self._last_qd = qd_ref[0]
+        block = self._run(len(q_ref), lambda i: self._knot(q_ref, qd_ref, tau_ff, i))
+        self._last_qd = qd_ref[-1]
+        return block
 
     def apply_torque(self, tau, n_steps: int) -> StepBlock:
         """Hold tau (6,) N m for n_steps: the drives in CST, tau as their torque offset."""
@@ -70,10 +75,15 @@ class HilBackend:
         return self._run(n_steps, lambda i: (self.plant.q, zero, tau))
 
     def _knot(self, q, qd, tau, i):
+        """Row i of the block; beyond its end, the last row's position extrapolated to second order
+        (the acceleration from the last two rows, across blocks), its torque held (the Coulomb
+        part of the feed-forward jumps where a joint reverses: no rate to extrapolate)."""
         k = len(q) - 1
         if i <= k:
             return q[i], qd[i], tau[i]
-        return q[k] + qd[k] * (i - k) * self.dt_s, qd[k], tau[k]
+        acc = (qd[k] - (qd[k - 1] if k >= 1 else self._last_qd)) / self.dt_s
+        h = (i - k) * self.dt_s
+        return q[k] + qd[k] * h + 0.5 * acc * h * h, qd[k] + acc * h, tau[k]
 
     def _run(self, k: int, knot) -> StepBlock:
         rig, n = self.rig, self.rig.steps_per_cycle
