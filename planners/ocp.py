@@ -54,7 +54,7 @@ class OcpOptions:
     level_check: bool = True  # plan() also solves the level-tray OCP (the check against TOPP-RA)
     compile: bool = True  # per-node functions as compiled C (needs cc; else CasADi's VM)
     barrier_tol_factor: float = 100.0  # IPOPT: leave each barrier subproblem earlier (fewer iterations)
-    max_iter: int = 1000
+    max_iter: int = 500
     mu_init: float = 1e-2  # IPOPT's initial barrier parameter for a cold solve
     tol: float = 1e-6
     refinements: int = 4  # warm re-solves that tighten families which overshoot between nodes
@@ -257,6 +257,24 @@ class WaiterOcp:
         U = np.clip(U, -lim[:, None], lim[:, None])
         return self.nlp.pack(T, X, U)
 
+    def check_start(self, mu: float | None = None) -> None:
+        """Raise PlanningError if the fixed start state (rest, tray level) already breaks a limit."""
+        mu = self.scenario.cups.mu if mu is None else mu
+        x = np.zeros(X_DIM)
+        if self.options.tilt:
+            x[1:4] = self.wrist_start
+        xs = x[self.nlp.x_free] / self.nlp.x_scale
+        g = np.array(self.nlp.g_node(xs, np.full(self.n_cups, self.margin * mu))).ravel()
+        for family, rows in self.node_rows.items():
+            values = g[rows]
+            bad = np.flatnonzero(values > 0 if family == "non_slip" else np.abs(values) > 1.0)
+            if bad.size:
+                i = int(bad[0])
+                joint = i + 4 if family == "wrist_acceleration" else i + 1
+                what = f"cup {i + 1} slides" if family == "non_slip" else \
+                    f"the {family.replace('_', ' ')} of joint {joint} is {abs(values[i]):.3f} x its 90 % limit"
+                raise PlanningError(f"infeasible limits: at the start pose (at rest, tray level) {what}")
+
     def unpack(self, w: np.ndarray):
         """t_nodes (n+1,), x_nodes (n+1, 12), u (n, 4) from a decision vector."""
         T, X, U = self.nlp.unpack(w)
@@ -374,6 +392,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
         baseline, baseline_error = None, str(exc)
     try:
         ocp = WaiterOcp(scenario, model, options)
+        ocp.check_start()
         reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
         level = level_tray_ocp(scenario, model, options, baseline) if options.level_check else None
         meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start)
