@@ -50,12 +50,25 @@ def from_drive(can_id: int, node_ids=NODE_IDS) -> bool:
     return node in node_ids and (can_id & 0x780) in DRIVE_SERVICES
 
 
-def _tracking(trace: dict) -> dict:
-    if not len(trace["q_ref"]):
-        return {}
-    err = trace["q_ref"] - trace["q"][: len(trace["q_ref"])]
-    return {"max_tracking_error_rad": np.abs(err).max(axis=0).tolist(),
-            "rms_tracking_error_rad": np.sqrt((err**2).mean(axis=0)).tolist()}
+def run_figures(trace: dict, tau_max_nm, t_e_s: float | None, final_slip_m, wall_s: float) -> dict:
+    """The keys of ``waiter run``'s run.json (waiter_env.run.RunTrace.summary), from a HIL trace."""
+    tau, n = trace["tau_nm"], len(trace["q"])
+    slip = trace["cup_slip_m"]
+    out = {"t_e_s": t_e_s, "steps": int(n), "wall_s": wall_s,
+           "max_cup_slip_m": (np.max(slip, axis=0) if len(slip) else np.asarray(final_slip_m)).tolist(),
+           "final_cup_slip_m": np.asarray(final_slip_m).tolist()}
+    if n:
+        sat = np.abs(tau) >= np.asarray(tau_max_nm)
+        ratio = np.abs(tau).max(axis=0) / np.asarray(tau_max_nm, float)
+        out.update(saturated_steps=int(np.count_nonzero(sat.any(axis=1))), max_torque_ratio=ratio.tolist(),
+                   torque_within_limit=bool(np.all(ratio < 1.0)))
+    if len(trace["q_ref"]):
+        err = trace["q_ref"] - trace["q"][: len(trace["q_ref"])]
+        moving = trace["t_s"][: len(err)] <= (t_e_s if t_e_s is not None else np.inf) + 1e-12
+        out.update(max_tracking_error_rad=np.abs(err).max(axis=0).tolist(),
+                   max_tracking_error_in_motion_rad=np.abs(err[moving]).max(axis=0).tolist(),
+                   rms_tracking_error_rad=np.sqrt((err**2).mean(axis=0)).tolist())
+    return out
 
 
 def summarize(rig: HilRig, trace: dict, wall_s: float, extra: dict) -> dict:
@@ -63,17 +76,13 @@ def summarize(rig: HilRig, trace: dict, wall_s: float, extra: dict) -> dict:
     plant = rig.plant
     has_cups = bool(plant.cups.ids)
     out = {
+        **run_figures(trace, plant.tau_max_nm, extra.pop("t_e_s", None),
+                      plant.cup_slip_m() if has_cups else np.zeros(0), wall_s),
         **extra,
         "backend": "hil",
-        "steps": int(plant.steps),
         "t_s": float(plant.steps * rig.dt_s),
-        "wall_s": wall_s,
         "rtf": float(plant.steps * rig.dt_s / wall_s) if wall_s > 0 else None,
-        "max_cup_slip_m": plant.cup_slip_m().tolist() if has_cups else [],
         "cup_fell": plant.cup_fell().tolist() if has_cups else [],
-        "saturated_steps": int(np.count_nonzero((np.abs(trace["tau_nm"]) >= plant.tau_max_nm).any(axis=1)))
-        if len(trace["tau_nm"]) else 0,
-        **_tracking(trace),
         "bus": {"interface": rig.config.bus.interface, "channel": rig.link.channel,
                 "cycle_s": rig.config.bus.cycle_s, "fd": rig.config.bus.timing.fd,
                 "bitrate_bit_s": rig.config.bus.timing.bitrate_bit_s, "load": rig.load.as_dict()},
@@ -126,7 +135,7 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
                 rig.run_plan(plan, bar)
             except WaiterError as exc:
                 error = str(exc)
-        extra = {"plan": plan_path, "t_e": plan.t_e, "error": error,
+        extra = {"plan": plan_path, "t_e_s": plan.t_e, "error": error,
                  "bus_load_warning": [str(w.message) for w in caught]}
         summary = summarize(rig, rig.trace.arrays(), time.perf_counter() - t0, extra)
         trace = write_outputs(rig, out_dir, log_path, summary)

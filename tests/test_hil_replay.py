@@ -46,7 +46,7 @@ def test_paper_plan_through_hil_tracks_within_twice_the_direct_run(hil_run, dire
 def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run, paper_plan):
     result, _ = hil_run
     _, direct_slip = direct_run
-    hil_slip = np.array(result.summary["max_cup_slip_m"])
+    hil_slip = np.array(result.summary["final_cup_slip_m"])
     assert np.all(np.abs(hil_slip - direct_slip) < 2e-4), (hil_slip, direct_slip)  # HIL adds no slip
     if direct_slip.max() >= 1e-3:
         pytest.xfail(f"the {paper_plan[1]} plan itself slips {direct_slip.max() * 1e3:.2f} mm in the direct "
@@ -59,7 +59,7 @@ def test_paper_plan_can_log_replays_to_an_identical_trace(scenario, hil_run, pap
     again = replay_log(scenario, out / "hil.log", tmp_path, q0=paper_plan[0].q[0], progress=False)
     for key in ("q", "qd", "tau_nm"):
         assert np.array_equal(again.trace[key], result.trace[key]), key
-    assert again.summary["max_cup_slip_m"] == result.summary["max_cup_slip_m"]
+    assert again.summary["final_cup_slip_m"] == result.summary["final_cup_slip_m"]
 
 
 def test_lockstep_runs_repeat_bit_for_bit(scenario, model, tmp_path):
@@ -82,6 +82,20 @@ def test_paced_mode_reports_jitter_and_missed_deadlines(scenario, model, tmp_pat
     assert back.summary["jitter"]["cycles"] == back.summary["replayed_frames"]
 
 
+def run_json_keys() -> set:
+    """The keys of ``waiter run``'s run.json (from waiter_env.run when it exists)."""
+    keys = {"t_e_s", "steps", "max_tracking_error_rad", "max_tracking_error_in_motion_rad",
+            "rms_tracking_error_rad", "max_cup_slip_m", "final_cup_slip_m", "saturated_steps",
+            "max_torque_ratio", "torque_within_limit", "wall_s"}
+    try:
+        from waiter_env.run import RunTrace
+    except ImportError:
+        return keys
+    z = np.zeros((2, 6))
+    trace = RunTrace(np.arange(2) * 4e-4, z, z, z, z, z, np.zeros((2, 1, 3)), np.zeros((2, 1)), np.zeros(2, bool), 4e-4)
+    return set(trace.summary(np.ones(6)))
+
+
 def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
     from waiter_cli import main
     plan = gentle_plan(scenario, model, t_e=0.2, ds=0.005, n=8)
@@ -90,7 +104,7 @@ def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
                "--can-log", str(tmp_path / "out" / "bus.asc"), "--fault", "drop:0x301:0.1-0.1"])
     assert rc == 0
     summary = json.loads((tmp_path / "out" / "hil.json").read_text())
-    assert {"steps", "max_cup_slip_m", "max_tracking_error_rad", "bus", "frames", "drive_faults"} <= set(summary)
+    assert run_json_keys() | {"bus", "frames", "drive_faults"} <= set(summary)
     assert summary["faults_injected"] == {"drop": 1}
     frames = list(can.LogReader(str(tmp_path / "out" / "bus.asc")))
     assert len(frames) == summary["frames"]["on_wire"]
