@@ -221,3 +221,13 @@ def test_waiter_identify_writes_the_model(tmp_path):
     assert doc["n_base"] == 48 and len(doc["standard_equivalent"]) == 72
     assert doc["excitation"]["cond_ratio"] >= 10 and doc["excitation"]["check_optimized"]["feasible"]
     assert (tmp_path / "identification.png").stat().st_size > 10_000
+
+
+def test_cli_defaults_match_the_library_defaults():
+    """The CLI states the defaults without importing PyBullet (whose banner would break the
+    one-line errors of every other command); they must agree with the dataclasses."""
+    from planners.identification import cli
+    from waiter_env.plant import MeasurementNoise
+
+    assert cli.DEFAULT_TAU_NOISE == MeasurementNoise().tau_std_frac
+    assert cli.DEFAULT_CUTOFF_HZ == MeasurementConfig().cutoff_hz

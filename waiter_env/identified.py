@@ -4,7 +4,9 @@ planner and the controller.
 Keys that readers rely on:
 - ``standard_equivalent``: (72,) a standard-parameter vector (layout of
   ``RobotModel.standard_parameters``) that gives exactly the torques of the identified base
-  parameters: the base parameters in the independent columns, zeros in the dependent ones.
+  parameters (base_map @ standard_equivalent = base_parameters). Identification writes the
+  nominal parameters with the independent columns shifted to match: zeros in the dependent
+  columns would give some bodies zero mass, which ``with_parameters`` (pinocchio) cannot take.
 - ``base_parameters`` (n_base,), ``independent_columns`` (n_base,) and ``base_map``
   (n_base, 72) with p_B = base_map @ pi (eq. 1's base parameters as combinations of the standard
   ones);

@@ -1,4 +1,7 @@
-"""``waiter identify``: the identification of Sect. 2.1 on the plant, to identified.json."""
+"""``waiter identify``: the identification of Sect. 2.1 on the plant, to identified.json.
+
+The heavy modules (PyBullet prints a banner on import) load only when the command runs.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,13 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from waiter_env.plant import MeasurementNoise
 from waiter_env.scenario import PAPER_SCENARIO, load_scenario
 
 from .errors import IdentificationError
-from .excitation import ExcitationConfig
-from .measurement import MeasurementConfig
-from .pipeline import IdentifyConfig, identify
+
+DEFAULT_TAU_NOISE = 0.002  # waiter_env.plant.MeasurementNoise's default
+DEFAULT_CUTOFF_HZ = 15.0   # MeasurementConfig's default
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,17 +32,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--w0", type=float, default=0.8, help="base frequency w0 in rad/s (eq. 4)")
     p.add_argument("--periods", type=float, default=2.0, help="measured Fourier periods per run")
     p.add_argument("--max-iter", type=int, default=150, help="SLSQP iterations")
-    p.add_argument("--tau-noise", type=float, default=MeasurementNoise().tau_std_frac,
+    p.add_argument("--tau-noise", type=float, default=DEFAULT_TAU_NOISE,
                    help="torque noise, standard deviation as a fraction of Q_max")
     p.add_argument("--encoder-bits", type=int, default=20, help="encoder resolution: 2 pi / 2^bits rad")
     p.add_argument("--no-noise", action="store_true", help="exact readouts (no quantization, no torque noise)")
-    p.add_argument("--cutoff-hz", type=float, default=MeasurementConfig().cutoff_hz,
+    p.add_argument("--cutoff-hz", type=float, default=DEFAULT_CUTOFF_HZ,
                    help="zero-phase low-pass corner for q and torques, Hz")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_identify)
 
 
-def config_from_args(args) -> IdentifyConfig:
+def config_from_args(args):
+    """The IdentifyConfig of the command-line options, validated."""
+    from waiter_env.plant import MeasurementNoise
+
+    from .excitation import ExcitationConfig
+    from .measurement import MeasurementConfig
+    from .pipeline import IdentifyConfig
+
     if args.max_iter < 1:
         raise IdentificationError(f"--max-iter must be >= 1, got {args.max_iter}")
     if not 1 <= args.encoder_bits <= 40:
@@ -57,6 +66,8 @@ def config_from_args(args) -> IdentifyConfig:
 
 
 def cmd_identify(args) -> int:
+    from .pipeline import identify
+
     config = config_from_args(args)
     scenario = load_scenario(args.scenario)
     result = identify(scenario, config, progress=not args.quiet)

@@ -3,8 +3,10 @@ nominal feed-forward, record the sampled (quantized) joint positions and the noi
 torques, and estimate qd and qdd from the sampled q alone by zero-phase filtering and
 differentiation, as on a real robot.
 
-The drive's PD loop reads the plant's state (a drive has its own velocity observer); the
-identification sees only what ``Plant.measured_q`` and ``Plant.measured_tau`` report.
+The feed-forward is the nominal model's (``scenario.robot_model()``: URDF inertias plus the
+scenario's declared friction; without the friction term slow joints stick-slip). The drive's PD
+loop reads the plant's state (a drive has its own velocity observer); the identification sees
+only what ``Plant.measured_q`` and ``Plant.measured_tau`` report.
 """
 from __future__ import annotations
 
