@@ -168,7 +168,8 @@ def test_clearance_sees_the_floor_and_skips_adjacent_links(clearance):
 
 
 # --- measurement on the plant, noise, verification ----------------------------------------------
-def test_noisy_plant_identification_beats_nominal_model(scenario, model, base, clearance, limits, excitation):
+def test_noisy_plant_identification_beats_nominal_model(scenario, model, base, clearance, limits, excitation,
+                                                        p_true):
     """Default encoder quantization and torque noise, qd/qdd from the sampled q: on a second,
     different trajectory the RMS torque error is <= 3 % of Q_max on every joint and below the
     nominal (URDF, no friction) model's."""
@@ -179,6 +180,9 @@ def test_noisy_plant_identification_beats_nominal_model(scenario, model, base, c
     assert raw.saturated_steps == 0
     assert np.abs(np.diff(raw.q_rad[:200], axis=0)).max() > 0  # the arm moves
     est = fit(model, base, process(raw, mconf), tau_max)
+    friction = base.independent >= 60  # the 12 viscous and Coulomb coefficients are base parameters
+    assert friction.sum() == 12
+    assert np.all(np.abs(est.p_base[friction] / p_true[friction] - 1.0) < 0.03), est.p_base[friction]
     other = seeded_start(model, clearance, limits, SMALL, seed=1000)
     assert not np.allclose(other.coefficients, excitation.optimized.coefficients)
     data = process(run_on_plant(scenario, other, mconf, seed=1, progress=False), mconf)

@@ -29,7 +29,8 @@ class Estimate:
         std: (n_base,) their standard deviations from the weighted residual.
         cond_weighted: condition number of W Theta_B (its square is the information matrix's).
         cond_equilibrated: the same after scaling every column to unit norm (the rank test).
-        n_samples: samples used (6 equations each).
+        n_samples: samples offered (6 equations each).
+        n_equations: equations used.
         residual_rms: RMS of the weighted residual e (eq. 2), a fraction of Q_max.
     """
 
@@ -39,16 +40,19 @@ class Estimate:
     cond_equilibrated: float
     n_samples: int
     residual_rms: float
+    n_equations: int = 0
 
     def to_json(self) -> dict:
-        return {"n_samples": self.n_samples, "cond_weighted_regressor": self.cond_weighted,
+        return {"n_samples": self.n_samples, "n_equations": self.n_equations,
+                "cond_weighted_regressor": self.cond_weighted,
                 "cond_information": self.cond_weighted ** 2,
                 "cond_equilibrated": self.cond_equilibrated, "residual_rms_frac": self.residual_rms,
                 "std": self.std.tolist()}
 
 
 def weighted_least_squares(Y_base: np.ndarray, tau_nm: np.ndarray, tau_max_nm,
-                           names: list[str] | None = None, max_cond: float = MAX_COND) -> Estimate:
+                           names: list[str] | None = None, max_cond: float = MAX_COND,
+                           keep: np.ndarray | None = None) -> Estimate:
     """Estimate the base parameters from regressor rows and measured torques.
 
     Args:
@@ -57,6 +61,7 @@ def weighted_least_squares(Y_base: np.ndarray, tau_nm: np.ndarray, tau_max_nm,
         tau_max_nm: (6,) Q_max for W = diag(1 / Q_max) (eq. 3).
         names: base-parameter names for the error messages.
         max_cond: largest accepted condition number of the column-equilibrated W Theta_B.
+        keep: (n, 6) bool, the equations to use (default all).
     """
     Y_base, tau_nm = np.asarray(Y_base, float), np.asarray(tau_nm, float)
     n, n_base = Y_base.shape[0], Y_base.shape[-1]
@@ -65,11 +70,14 @@ def weighted_least_squares(Y_base: np.ndarray, tau_nm: np.ndarray, tau_max_nm,
         raise IdentificationError(f"torques have shape {tau_nm.shape}, the regressor {n} samples of 6 joints")
     check_finite("regressor", Y_base)
     check_finite("measured torque", tau_nm)
-    if 6 * n < MIN_ROWS_PER_PARAMETER * n_base:
-        raise IdentificationError(f"the data is too short: {n} samples give {6 * n} equations for "
-                                  f"{n_base} base parameters (need >= {MIN_ROWS_PER_PARAMETER * n_base})")
+    rows = np.ones(6 * n, bool) if keep is None else np.asarray(keep, bool).reshape(-1)
+    if rows.size != 6 * n:
+        raise IdentificationError(f"keep has {rows.size} entries, the data {6 * n} equations")
+    if rows.sum() < MIN_ROWS_PER_PARAMETER * n_base:
+        raise IdentificationError(f"the data is too short: {n} samples give {int(rows.sum())} equations "
+                                  f"for {n_base} base parameters (need >= {MIN_ROWS_PER_PARAMETER * n_base})")
     w = weights(tau_max_nm)
-    A, b = weighted_rows(Y_base, w), (tau_nm * w).ravel()
+    A, b = weighted_rows(Y_base, w)[rows], (tau_nm * w).ravel()[rows]
     cond_eq = _check_rank(A, names, max_cond)
     p, *_ = np.linalg.lstsq(A, b, rcond=None)
     r = A @ p - b
@@ -79,7 +87,7 @@ def weighted_least_squares(Y_base: np.ndarray, tau_nm: np.ndarray, tau_max_nm,
     R_inv = sla.solve_triangular(R, np.eye(n_base))  # for the covariance only, not the fit
     std = np.sqrt(r @ r / dof) * np.linalg.norm(R_inv, axis=1)
     return Estimate(p_base=p, std=std, cond_weighted=float(sv[0] / sv[-1]), cond_equilibrated=cond_eq,
-                    n_samples=n, residual_rms=float(np.sqrt(np.mean(r**2))))
+                    n_samples=n, residual_rms=float(np.sqrt(np.mean(r**2))), n_equations=int(rows.sum()))
 
 
 def _check_rank(A: np.ndarray, names: list[str], max_cond: float) -> float:

@@ -19,6 +19,7 @@ from .regressor import standard_names, stacked_regressor
 from .verification import plot_verification, verify
 
 VERIFICATION_SEED_OFFSET = 1000
+REVERSAL_QD_RAD_S = 0.05
 
 
 def base_count_note(base: BaseParameters) -> str:
@@ -94,7 +95,8 @@ class Identification:
             "verification": self.verification,
             "excitation": {**self.excitation.to_json(), "limits": self.limits.to_json()},
             "measurement": self.measurement,
-            "estimation": self.estimate.to_json(),
+            "estimation": {**self.estimate.to_json(), "reversal_qd_rad_s": REVERSAL_QD_RAD_S,
+                           "solver": "numpy.linalg.lstsq on W Theta_B p_B = W Q_M (eqs. 2, 3, 10)"},
             "seed": self.config.seed,
             "scenario_source": self.scenario.source,
             "scenario": self.scenario.to_dict(),
@@ -112,10 +114,17 @@ class Identification:
         return json_path, png_path
 
 
-def fit(model, base: BaseParameters, data: ProcessedData, tau_max_nm) -> Estimate:
-    """Weighted least squares (eq. 10) on processed samples."""
+def fit(model, base: BaseParameters, data: ProcessedData, tau_max_nm,
+        reversal_qd_rad_s: float = REVERSAL_QD_RAD_S) -> Estimate:
+    """Weighted least squares (eq. 10) on processed samples.
+
+    The equation of joint j is left out where |qd_j| < reversal_qd_rad_s: around a velocity
+    reversal the low-passed torque smears the Coulomb step that sign(qd) puts at one instant,
+    which biased the friction estimates by up to 5 % (below 1 % without those samples).
+    """
     Y = base.columns(stacked_regressor(model, data.q, data.qd, data.qdd))
-    return weighted_least_squares(Y, data.tau, tau_max_nm, base.definitions())
+    return weighted_least_squares(Y, data.tau, tau_max_nm, base.definitions(),
+                                  keep=np.abs(data.qd) >= reversal_qd_rad_s)
 
 
 def identify(scenario: Scenario, config: IdentifyConfig = IdentifyConfig(),
