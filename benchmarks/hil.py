@@ -50,7 +50,8 @@ def smooth_plan(scenario, t_e: float, ds: float = 0.05, n: int = 24) -> Trajecto
                                  scenario.plant.dt_s)
 
 
-def lockstep_rtf(scenario, plan, paced: bool = False) -> tuple[float, HilRig]:
+def lockstep_rtf(scenario, plan, paced: bool = False) -> tuple[float, float, HilRig]:
+    """(RTF of the whole run incl. NMT/SDO set-up and enabling, RTF of the cyclic phase, rig)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", BusLoadWarning)
         rig = HilRig(scenario, HilConfig(paced=paced, settle_s=0.0), plan.q[0])
@@ -58,7 +59,8 @@ def lockstep_rtf(scenario, plan, paced: bool = False) -> tuple[float, HilRig]:
     rig.run_plan(plan)
     wall = time.perf_counter() - start
     rig.close()
-    return rig.plant.steps * rig.dt_s / wall, rig
+    sim = rig.plant.steps * rig.dt_s
+    return sim / wall, sim / (wall - rig.setup_wall_s), rig
 
 
 def direct_rtf(scenario, plan) -> float:
@@ -71,17 +73,21 @@ def direct_rtf(scenario, plan) -> float:
 def main() -> None:
     scenario = load_scenario()
     plan = smooth_plan(scenario, PLAN_S)
-    lock, direct = [], []
+    lock, cyclic, direct = [], [], []
     for _ in tqdm(range(REPEATS), desc="hil benchmark"):
-        lock.append(lockstep_rtf(scenario, plan)[0])
+        whole, cyc, _ = lockstep_rtf(scenario, plan)
+        lock.append(whole)
+        cyclic.append(cyc)
         direct.append(direct_rtf(scenario, plan))
-    _, paced_rig = lockstep_rtf(scenario, smooth_plan(scenario, PACED_S), paced=True)
+    _, _, paced_rig = lockstep_rtf(scenario, smooth_plan(scenario, PACED_S), paced=True)
     jitter = jitter_stats(paced_rig.jitter_s)
     best_lock, best_direct = max(lock), max(direct)
     print(f"lock-step HIL {best_lock:.2f} x real time, direct plant {best_direct:.2f} x; paced p99 jitter "
           f"{jitter['p99_us']:.0f} us, {paced_rig.overruns} of {jitter['cycles']} cycles missed their deadline")
     print(json.dumps({"lockstep_rtf": round(best_lock, 3), "direct_rtf": round(best_direct, 3),
                       "cost_ratio": round(best_direct / best_lock, 3),
+                      "lockstep_cyclic_rtf": round(max(cyclic), 3),
+                      "cyclic_cost_ratio": round(best_direct / max(cyclic), 3),
                       "paced_p99_jitter_us": round(jitter["p99_us"], 1),
                       "paced_median_jitter_us": round(jitter["median_us"], 1),
                       "paced_max_jitter_us": round(jitter["max_us"], 1),

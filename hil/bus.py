@@ -62,7 +62,18 @@ class BusConfig:
 class FlatCopyVirtualBus(VirtualBus):
     """python-can's virtual bus, which hands each receiver a copy of the frame: made here with the
     Message constructor instead of ``copy.deepcopy`` (a Message holds scalars and its data bytes,
-    so the copy is the same, at a fifth of the cost; it was a third of a lock-step cycle)."""
+    so the copy is the same, at a fifth of the cost; it was a third of a lock-step cycle). Its
+    receive queue is a ``queue.SimpleQueue`` (unbounded, as the virtual bus's default), whose
+    put/get the stock virtual buses on the same channel call just the same."""
+
+    def __init__(self, channel, **kwargs):
+        super().__init__(channel=channel, **kwargs)
+        from can.interfaces.virtual import channels_lock
+
+        with channels_lock:
+            fast = queue.SimpleQueue()
+            self.channel[self.channel.index(self.queue)] = fast
+            self.queue = fast
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()

@@ -466,8 +466,6 @@ class DriveEmulator:
             tau = self._brake(q_rad, qd_rad_s)
         limit = self.p.max_torque_permille * 1e-3 * self.p.rated_torque_nm
         self.tau_nm = min(max(tau, -limit), limit)
-        if self.sm.statusword != self._last_status_sent:
-            self._publish_status()
         return self.tau_nm
 
     def _reference(self) -> tuple[float, float, float]:

@@ -58,9 +58,14 @@ class HilConfig:
     settle_s: float = 0.1
 
 
+CUP_SAMPLE_CYCLES = 5  # the cups' slip is sampled every 5 bus cycles (10 ms): it costs a tenth of a cycle
+
+
 @dataclass
 class Trace:
-    """What happened, per plant step (k rows) and per bus cycle (c rows); SI units."""
+    """What happened: per plant step (t_s, q, qd, tau_nm, q_ref), per bus cycle (cycle_t_s,
+    statusword, position_actual as the master received it) and every CUP_SAMPLE_CYCLES cycles
+    (cup_t_s, cup_slip_m); SI units."""
 
     t_s: list = field(default_factory=list)
     q: list = field(default_factory=list)
@@ -70,6 +75,7 @@ class Trace:
     cycle_t_s: list = field(default_factory=list)
     statusword: list = field(default_factory=list)
     position_actual: list = field(default_factory=list)
+    cup_t_s: list = field(default_factory=list)
     cup_slip_m: list = field(default_factory=list)
 
     def arrays(self) -> dict:
@@ -115,6 +121,7 @@ class HilRig:
         self.jitter_s: list[float] = []
         self.overruns = 0
         self.bus_off_at_s = None
+        self.setup_wall_s = 0.0
         self._drive_faults = list(config.faults.drive_faults)
 
     # --- time ---------------------------------------------------------------------------------
@@ -168,7 +175,8 @@ class HilRig:
         tr.statusword.append([d.sm.statusword for d in self.station.drives])
         if self.master is not None:
             tr.position_actual.append(self.master.position_actual_rad.copy())
-        if self.plant.cups.ids:
+        if self.plant.cups.ids and len(tr.cycle_t_s) % CUP_SAMPLE_CYCLES == 1:
+            tr.cup_t_s.append(self.plant.steps * self.dt_s)
             tr.cup_slip_m.append(self.plant.cup_slip_m())
 
     def _inject_due(self) -> None:
@@ -201,7 +209,9 @@ class HilRig:
 
         idx = np.minimum(np.arange(cycles * n + 1), m - 1)
         q_ref = plan.q[idx]
+        t0 = time.perf_counter()
         self.start(sample(0), sample(n))
+        self.setup_wall_s = time.perf_counter() - t0
         pace = _Pacer(n * self.dt_s) if self.config.paced else None
         try:
             for j in range(cycles):
