@@ -13,8 +13,6 @@ from __future__ import annotations
 import json
 import time
 
-import numpy as np
-
 from planners.identification.base_parameters import find_base_parameters
 from planners.identification.clearance import Clearance
 from planners.identification.excitation import (ConditionObjective, ExcitationConfig, ExcitationConstraints,
