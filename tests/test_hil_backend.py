@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hil_helpers import gentle_plan
+from test_hil_helpers import gentle_plan
 from waiter_env.protocols import Backend, make_backend
 
 

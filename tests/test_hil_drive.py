@@ -5,7 +5,7 @@ from canopen import SdoAbortedError
 
 from hil.master import DriveSettings
 from hil.safety import SafetyError, check_setpoints
-from hil_helpers import make_rig
+from test_hil_helpers import make_rig
 from waiter_env.plant import default_start
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from hil.faults import FaultSpecError, parse_fault_specs
 from hil.runner import HilConfig
-from hil_helpers import gentle_plan, make_rig
+from test_hil_helpers import gentle_plan, make_rig
 
 
 @pytest.fixture(scope="module")

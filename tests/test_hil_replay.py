@@ -7,7 +7,7 @@ import pytest
 
 from hil.replay import replay_log, replay_plan
 from hil.runner import HilConfig
-from hil_helpers import gentle_plan
+from test_hil_helpers import gentle_plan
 from waiter_env.backend import SimBackend
 
 

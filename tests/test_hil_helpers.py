@@ -1,4 +1,4 @@
-"""Shared helpers of the HIL tests: a rig with the drives on a plant, and a short smooth plan."""
+"""Shared helpers of the HIL tests (no tests here): a rig with the drives on a plant, a gentle plan."""
 import warnings
 
 import numpy as np
