@@ -151,6 +151,7 @@ class DriveEmulator:
         self.events: list[DriveEvent] = []
         self.mode = cia402.MODE_CSP
         self.error_code = 0
+        self._error_register = 0
         self.pd: AxisLoop | None = None
         self.q_rad, self.qd_rad_s, self.tau_nm = float(q0_rad), 0.0, 0.0
         self._brake_rad, self._hold_tau_nm = float(q0_rad), 0.0
@@ -158,7 +159,6 @@ class DriveEmulator:
         self._fresh_objs: set[int] = set()
         self._cyclic_objs: set[int] = set()
         self._k0, self._k1 = _Knot(q0_rad), _Knot(q0_rad)
-        self._primed = False
         self._phase_steps = 0
         self._steps_per_cycle = 5
         self._missed_in_row = 0
@@ -279,7 +279,6 @@ class DriveEmulator:
             return self._rx[index]
         return None
 
-    _error_register = 0
 
     def _torque_permille(self, tau_nm: float) -> int:
         return int(min(max(round(1000.0 * tau_nm / self.p.rated_torque_nm), INT16_MIN), INT16_MAX))
@@ -325,7 +324,7 @@ class DriveEmulator:
         self._k1 = _Knot(self.q_rad, 0.0, tau0)
         self._k0 = self._k1
         self._hold_tau_nm = tau0
-        self._primed, self._fresh_objs = True, set()
+        self._fresh_objs = set()
         self._missed_in_row, self._since_sync_steps, self._fe_time_s = 0, 0, 0.0
         self.sm.flags &= ~cia402.FOLLOWING_ERROR
 
@@ -483,10 +482,10 @@ class DriveEmulator:
 
     def _operate(self, q: float, qd: float) -> float:
         self._since_sync_steps += 1
-        if self._primed and self._since_sync_steps > self.p.loss_limit * self._steps_per_cycle:
+        if self._since_sync_steps > self.p.loss_limit * self._steps_per_cycle:
             self._since_sync_steps = 0
             self._comm_loss(f"SYNC missing for {self.p.loss_limit} cycles")
-            return self.step_again(q, qd)
+            return self._stopping(q, qd)
         q_ref, v_ref, tau_ff = self._reference()
         self._hold_tau_nm = tau_ff
         if self.mode == cia402.MODE_CST:
@@ -496,7 +495,8 @@ class DriveEmulator:
         self._check_following_error(q_ref - q)
         return tau_ff + self.pd.torque(q_ref, v_ref, q, qd)
 
-    def step_again(self, q: float, qd: float) -> float:
+    def _stopping(self, q: float, qd: float) -> float:
+        """The torque once a communication loss stopped the drive (ramp, or the brake)."""
         state = self.sm.state
         if state in (cia402.QUICK_STOP_ACTIVE, cia402.FAULT_REACTION_ACTIVE) and np.isfinite(self._ramp_v):
             return self._ramp(q, qd)
@@ -557,10 +557,6 @@ class DriveEmulator:
         return self.pd.torque(q_ref, v_ref, q, qd)
 
     # --- readouts ----------------------------------------------------------------------------
-    def reference(self) -> tuple[float, float]:
-        """The position and velocity demand of the last loop step (rad, rad/s)."""
-        return self._k0.pos_rad, self._k0.vel_rad_s
-
     def status(self) -> dict:
         return {"node_id": self.id, "state": self.sm.state, "statusword": f"0x{self.sm.statusword:04X}",
                 "error_code": f"0x{self.error_code:04X}", "nmt": self.node.nmt.state, **self.counters.as_dict()}

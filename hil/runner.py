@@ -16,7 +16,7 @@ each cycle started (jitter: median, p99, max) and how many cycles overran their 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 

@@ -1,6 +1,5 @@
 """Bus layer: the bus-load model against a hand calculation, CAN logs, SocketCAN, bad frames."""
 import socket
-import warnings
 
 import can
 import numpy as np
