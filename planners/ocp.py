@@ -19,7 +19,7 @@ overshoot and the problem re-solved warm (``OcpOptions.refinements``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -28,7 +28,7 @@ from tqdm import tqdm
 from waiter_env.errors import UnreachableError, WaiterError
 from waiter_env.model import RobotModel
 from waiter_env.scenario import Scenario
-from waiter_env.trajectory import Trajectory, joint_trajectory
+from waiter_env.trajectory import Trajectory, joint_trajectory, sample_chain
 
 from .ocp_check import check_trajectory, node_times
 from .ocp_nlp import U_DIM, X_DIM, NodeModel, Transcription
@@ -324,7 +324,6 @@ class WaiterOcp:
     def dense_motion(self):
         """t, q, qd, qdd, x on the dense grid for the last solution (either mode)."""
         t_nodes, x_nodes, u = self.unpack(self.last["w"])
-        from waiter_env.trajectory import sample_chain
         dt = self.scenario.plant.dt_s
         t = np.arange(int(np.floor(t_nodes[-1] / dt + 1e-9)) + 1) * dt
         if t[-1] < t_nodes[-1] - 1e-12:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import waiter_cli
-from planners.ocp import OcpOptions, PlanningError, WaiterOcp, plan
+from planners.ocp import OcpOptions, PlanningError, WaiterOcp, plan, solve_with_refinement
 from planners.toppra_baseline import plan_level_tray
 from waiter_env.trajectory import Trajectory
 
@@ -59,14 +59,20 @@ def test_trajectory_rest_to_rest_and_consistent(paper_plan, model, scenario, tmp
     np.testing.assert_allclose(back.q, traj.q)
 
 
-def test_warm_resolve_for_more_friction_is_faster(scenario, model):
+def test_dense_refinement_and_warm_resolve(scenario, model):
+    """With zero tolerance the overshoot between nodes is tightened away; then mu +5 % warm."""
     baseline = plan_level_tray(scenario, model)
-    ocp = WaiterOcp(scenario, model, OcpOptions(progress=False))
-    cold = ocp.solve(None, ocp.initial_guess(baseline))
+    ocp = WaiterOcp(scenario, model, OcpOptions(progress=False, dense_tolerance=0.0, refinements=3))
+    reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
+    assert len(reports) >= 2 and all(r.success for r in reports)
+    tightened = np.concatenate([v for v in ocp.tighten.values()])
+    assert tightened.min() < 1.0 and tightened.min() > 0.99
+    assert check["max_ratio"] <= 1.0 + 5e-5
+    assert reports[-1].t_e >= reports[0].t_e - 1e-6  # tighter limits cannot be faster
     warm = ocp.resolve(scenario.cups.mu * 1.05)
-    assert cold.success and warm.success
-    assert warm.t_e < cold.t_e  # more friction, shorter motion
-    assert warm.iterations < cold.iterations
+    assert warm.success
+    assert warm.t_e < reports[-1].t_e  # more friction, shorter motion
+    assert warm.iterations < reports[0].iterations
 
 
 def test_toppra_baseline_respects_its_limits(scenario, model):
