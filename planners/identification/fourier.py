@@ -60,6 +60,12 @@ class FourierTrajectory:
                 "layout": "per joint: q0, a_1..a_NF, b_1..b_NF (eq. 4)"}
 
 
+def period_grid(w0_rad_s: float, n: int) -> np.ndarray:
+    """n equally spaced times over one period, s, offset by half a step: t = 0 is a rest point
+    where sign(qd) (the Coulomb columns) would flip under any perturbation."""
+    return (np.arange(n) + 0.5) * (2.0 * np.pi / w0_rad_s) / n
+
+
 def rest_constraint_matrix(w0_rad_s: float, n_harmonics: int) -> np.ndarray:
     """(2, 1 + 2 N_F) rows C with C @ c_i = (qd_i(0), qdd_i(0)): the series starts and, after
     whole periods, ends at rest when both vanish."""
