@@ -105,6 +105,8 @@ class Master:
         self.emcy: list[dict] = []
         self.events: list[dict] = []
         self.heartbeats = np.zeros(n, int)
+        self.last_heartbeat_s = np.full(n, np.nan)
+        self.heartbeat_period_s = 0.0
         self.sync_count = 0
         self.stopping = False
         self._setpoint_vars: list[tuple] = []
@@ -114,6 +116,8 @@ class Master:
     def configure(self, gains: CascadedPDGains, settings: DriveSettings = DriveSettings()) -> None:
         """NMT pre-operational, limits, gains, modes and the PDO layout by SDO, then OPERATIONAL."""
         self.network.nmt.state = "PRE-OPERATIONAL"
+        self.heartbeat_period_s = settings.heartbeat_ms * 1e-3
+        self.last_heartbeat_s[:] = self.link.clock()
         for j, node in enumerate(self.nodes):
             self._write_parameters(j, node, gains, settings)
             self._write_pdo_layout(node)
@@ -203,11 +207,19 @@ class Master:
             rp3.transmit()
 
     def sync(self) -> None:
-        """SYNC (SyncProducer) and the master's reaction to a drive fault: quick stop the rest."""
+        """SYNC (SyncProducer) and the master's reactions: a drive in FAULT, or one whose
+        heartbeat (0x1017) has not come for 2.5 periods (canopen only records heartbeats, so the
+        consumer's timeout is checked here), quick-stops all the others."""
         self.network.sync.transmit()
         self.sync_count += 1
-        if not self.stopping and any(n.is_faulted() for n in self.nodes):
+        if self.stopping:
+            return
+        if any(n.is_faulted() for n in self.nodes):
             self.quick_stop_all("a drive reported FAULT")
+        elif self.heartbeat_period_s > 0:
+            silent = np.flatnonzero(self.link.clock() - self.last_heartbeat_s > 2.5 * self.heartbeat_period_s)
+            if silent.size:
+                self.quick_stop_all(f"heartbeat of drive {self.nodes[silent[0]].id} lost")
 
     def quick_stop_all(self, why: str) -> None:
         self.stopping = True
@@ -227,3 +239,4 @@ class Master:
 
     def _on_heartbeat(self, j: int) -> None:
         self.heartbeats[j] += 1
+        self.last_heartbeat_s[j] = self.link.clock()

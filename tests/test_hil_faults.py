@@ -166,3 +166,14 @@ def test_quick_stop_decelerates_at_0x6085(scenario):
     assert slope == pytest.approx(-40.0, rel=0.1)
     assert rig.station.by_id[6].sm.state == "SWITCH ON DISABLED" and abs(qd[-1]) < 0.05
     rig.close()
+
+
+def test_a_silent_drive_is_caught_by_the_heartbeat_timeout(scenario, plan):
+    """Drive 4's heartbeats (0x704, every 100 ms) dropped from 0.05 s: 2.5 periods later the
+    master quick-stops every drive."""
+    rig = run(scenario, plan, ["drop:0x704:0.05-10"], settle_s=0.1)
+    assert any("heartbeat of drive 4 lost" in e["what"] for e in rig.master.events)
+    t_stop = rig.master.events[0]["t_s"]
+    assert 0.25 <= t_stop <= 0.26
+    assert all(d.sm.state == "SWITCH ON DISABLED" for d in rig.station.drives)
+    rig.close()
