@@ -6,7 +6,8 @@ g = (shooting defects, node constraints, end-level rows). The node constraints (
 wrist accelerations, torques and friction cones) are one SX function of a node's state; its
 Jacobian and its Lagrangian Hessian are generated once, as SX functions of one node, mapped over the
 nodes and laid out block-diagonally (``sparsity_cast``), which is several times cheaper than AD
-through the mapped MX graph. The small rest (defects, cost, end rows) is plain SX.
+through the mapped MX graph; compiled to C they are about ten times cheaper again. The small rest
+(defects, cost, end rows) is differentiated by CasADi over the mapped MX step function.
 """
 from __future__ import annotations
 
@@ -182,21 +183,22 @@ class Transcription:
 def compile_functions(functions: list[ca.Function], flags: tuple[str, ...] = ("-O0",)) -> list[ca.Function] | None:
     """The functions generated as C, compiled with the system's cc and loaded back; None if no cc.
 
-    The shared library lives in a temporary folder that is removed once loaded (the loaded
-    mapping stays valid).
+    Each function is its own library, all compiled at once (parallel gcc processes). The libraries
+    live in a temporary folder that is removed once loaded (the loaded mappings stay valid).
     """
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         return None
     with tempfile.TemporaryDirectory(prefix="waiter_jit_") as tmp:
-        source = Path(tmp) / "waiter_nodes.c"
-        library = Path(tmp) / "waiter_nodes.so"
-        gen = ca.CodeGenerator(source.name, {"with_header": False})
+        jobs = []
         for f in functions:
+            source, library = Path(tmp) / f"{f.name()}.c", Path(tmp) / f"{f.name()}.so"
+            gen = ca.CodeGenerator(source.name, {"with_header": False})
             gen.add(f)
-        gen.generate(str(tmp) + "/")
-        result = subprocess.run([cc, "-fPIC", "-shared", *flags, str(source), "-o", str(library), "-lm"],
-                                capture_output=True, text=True)
-        if result.returncode != 0:
+            gen.generate(str(tmp) + "/")
+            jobs.append((f, library, subprocess.Popen([cc, "-fPIC", "-shared", *flags, str(source), "-o", str(library),
+                                                       "-lm"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
+        codes = [job.wait() for _, _, job in jobs]
+        if any(codes):
             return None
-        return [ca.external(f.name(), str(library)) for f in functions]
+        return [ca.external(f.name(), str(library)) for f, library, _ in jobs]
