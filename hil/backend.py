@@ -2,7 +2,8 @@
 
 Every block goes over the bus: the master streams the block's rows as setpoints (one every bus
 cycle, two cycles ahead; beyond the block's end it extrapolates the last row with its velocity),
-the drives interpolate and close their own 400 us loops on the plant. ``apply_torque`` switches
+the drives interpolate and close their own 400 us loops on the plant. Every row is checked
+against the joint, velocity and torque limits before it is sent. ``apply_torque`` switches
 the drives to CST (by SDO) and sends the torques as torque offsets. ``info()`` carries the bus
 and drive state.
 """
@@ -18,6 +19,7 @@ from waiter_env.protocols import BackendState, StepBlock
 from . import cia402
 from .busload import BusLoadWarning
 from .runner import HilConfig, HilRig
+from .safety import check_setpoints
 
 
 class HilBackend:
@@ -39,6 +41,9 @@ class HilBackend:
                                                  solver_iterations=solver_iterations), q0)
         self.dt_s = self.plant.dt_s
         self.n_cups = len(self.plant.cups.ids)
+        model = scenario.robot_model(friction=False)
+        self._limits = (np.asarray(model.q_min_rad), np.asarray(model.q_max_rad),
+                        np.asarray(scenario.limits.qd_max_rad_s, float), np.asarray(scenario.limits.tau_max_nm, float))
         self._gains = gains
         self.rig: HilRig | None = None
         self.reset()
@@ -60,6 +65,7 @@ class HilBackend:
     def track(self, q_ref, qd_ref, tau_ff) -> StepBlock:
         """k inner steps towards the rows of (q_ref, qd_ref, tau_ff) (k, 6), sent once per bus cycle."""
         q_ref, qd_ref, tau_ff = (np.atleast_2d(np.asarray(a, float)) for a in (q_ref, qd_ref, tau_ff))
+        check_setpoints(self.plant.t_s + np.arange(len(q_ref)) * self.dt_s, q_ref, qd_ref, tau_ff, *self._limits)
         self._set_mode(cia402.MODE_CSP)
         if self._last_qd is None:
             self._last_qd = qd_ref[0]
@@ -70,6 +76,9 @@ class HilBackend:
     def apply_torque(self, tau, n_steps: int) -> StepBlock:
         """Hold tau (6,) N m for n_steps: the drives in CST, tau as their torque offset."""
         tau = np.asarray(tau, float)
+        q_min, q_max, qd_max, tau_max = self._limits
+        check_setpoints(np.array([self.plant.t_s]), self.plant.q[None], np.zeros((1, 6)), tau[None],
+                        q_min - np.inf, q_max + np.inf, qd_max, tau_max)
         self._set_mode(cia402.MODE_CST)
         zero = np.zeros(6)
         return self._run(n_steps, lambda i: (self.plant.q, zero, tau))

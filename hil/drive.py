@@ -613,7 +613,7 @@ class DriveStation:
                 d.counters.unknown_cob_id += 1
             return
         drives, lengths = owners
-        if len(msg.data) not in lengths or (msg.arbitration_id == NMT_COB_ID and msg.data[1] not in (0, *self.by_id)):
+        if len(msg.data) not in lengths:
             for d in drives:
                 d.counters.malformed += 1
             return

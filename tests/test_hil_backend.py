@@ -43,3 +43,13 @@ def test_hil_backend_torque_mode_and_bit_exact_reset(scenario, model, plan):
         backend.reset(seed=3)
         again = backend.apply_torque(hold, 50)
         assert np.array_equal(first.q, again.q)
+
+
+def test_hil_backend_refuses_a_setpoint_beyond_the_limits(scenario, plan):
+    from hil.safety import SafetyError
+    with make_backend("hil", scenario, q0=plan.q[0], with_cups=False) as backend:
+        qd = plan.qd[:5].copy()
+        qd[3, 1] = 5.0  # joint 2: Table 3 allows 4.3 rad/s
+        with pytest.raises(SafetyError, match=r"sample 3 .* joint 2: velocity 5 outside \+-4.3 rad/s"):
+            backend.track(plan.q[:5], qd, plan.tau_ff[:5])
+        assert backend.state().t_s == 0.0  # nothing was sent, nothing moved
