@@ -121,10 +121,16 @@ def cmd_busload(args) -> int:
     from .busload import BusTiming, bus_load, check_bus_load
     from .master import cyclic_frame_bytes
 
+    import warnings
+
     load = bus_load(cyclic_frame_bytes(args.axes), args.cycle_ms * 1e-3,
                     BusTiming(args.bitrate, args.fd, args.data_bitrate))
     print(json.dumps(load.as_dict()))
-    check_bus_load(load)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_bus_load(load)
+    for w in caught:
+        print(f"waiter hil busload: warning: {w.message}")
     return 0
 
 
