@@ -13,9 +13,14 @@ from .protocols import BackendState, StepBlock
 from .scenario import Scenario
 
 
+def display_available() -> bool:
+    """False on a Linux machine without X or Wayland display (PyBullet's GUI would hang there)."""
+    return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def require_display() -> None:
     """PyBullet's GUI blocks forever without a display: refuse it with a clear error instead."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if not display_available():
         raise BackendError("the GUI (render_mode 'human') needs a display and DISPLAY is not set; "
                            "use render_mode 'rgb_array' on a headless machine")
 

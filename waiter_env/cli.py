@@ -1,4 +1,4 @@
-"""Subcommands of waiter_env: check a scenario, hold the tray still in the plant."""
+"""Subcommands of waiter_env: check a scenario, hold the tray still, execute a plan in the plant."""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic import write_json
+from .control import DEFAULT_BANDWIDTH_RAD_S, FEEDFORWARD_KINDS
 from .scenario import PAPER_SCENARIO, load_scenario
 
 
@@ -28,6 +29,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gui", action="store_true", help="open PyBullet's GUI")
     p.add_argument("--out", type=Path, default=None, help="folder for hold.json")
     p.set_defaults(func=cmd_hold)
+
+    p = sub.add_parser("run", help="execute a plan in the plant with feed-forward and cascaded PD",
+                       description="Execute PLAN.npz at 400 us with the model-based feed-forward of "
+                                   "eq. (11) plus cascaded PD, and write run_trace.npz, run.json and "
+                                   "the plots of Figs. 12-13 to --out.",
+                       epilog="examples:\n  waiter run logs/plan/plan.npz --out logs/run\n"
+                              "  waiter run logs/plan/plan.npz --model logs/identified.json --compare --out logs/run",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("plan", type=Path, help="trajectory file (.npz with its .json sidecar)")
+    p.add_argument("--out", type=Path, default=Path("logs/run"), help="output folder (default: logs/run)")
+    p.add_argument("--scenario", default=None, help="scenario TOML (default: the plan's own, else the paper's)")
+    p.add_argument("--feedforward", choices=FEEDFORWARD_KINDS, default=None,
+                   help="model of the feed-forward (default: identified with --model, else nominal)")
+    p.add_argument("--model", type=Path, default=None, help="identified.json for --feedforward identified")
+    p.add_argument("--no-cup-payload", action="store_true",
+                   help="leave the cups out of the feed-forward model")
+    p.add_argument("--bandwidth", type=float, default=DEFAULT_BANDWIDTH_RAD_S,
+                   help=f"closed-loop bandwidth of the cascaded PD, rad/s (default {DEFAULT_BANDWIDTH_RAD_S:g})")
+    p.add_argument("--backend", default="sim", help="backend name: sim or hil (default sim)")
+    p.add_argument("--settle", type=float, default=0.2, help="hold the end for this long, s (default 0.2)")
+    p.add_argument("--compare", action="store_true",
+                   help="also run the other feed-forwards (identified if --model, nominal, none) into subfolders")
+    p.add_argument("--seed", type=int, default=0, help="seed of the backend's measurement noise")
+    p.set_defaults(func=cmd_run)
 
 
 def add_scenario_option(p: argparse.ArgumentParser) -> None:
@@ -59,3 +84,9 @@ def cmd_hold(args) -> int:
     if args.out is not None:
         write_json(Path(args.out) / "hold.json", result)
     return 0 if np.all(slip < 1e-4) else 1
+
+
+def cmd_run(args) -> int:
+    from .run_cli import run_command
+
+    return run_command(args)

@@ -12,7 +12,7 @@ The explicit (one step late) velocity loop is stable only while kv dt / M_ii < 2
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pinocchio as pin
@@ -36,19 +36,23 @@ class CascadedPDGains:
     Attributes:
         kp_pos_1_s: position loop, velocity command per position error, 1/s.
         kv_nm_s_rad: velocity loop proportional gain, N m s/rad.
-        ki_vel_nm_rad: velocity loop integral gain, N m/rad (0: pure cascaded PD).
-        integral_limit_nm: bound of the integral term's torque (anti-windup), N m.
+        ki_vel_nm_rad: velocity loop integral gain, N m/rad (default 0: pure cascaded PD).
+        integral_limit_nm: bound of the integral term's torque (anti-windup), N m (default inf).
         inertia_kg_m2: the M_ii the gains were designed for (for the stability check), kg m^2.
     """
 
     kp_pos_1_s: np.ndarray
     kv_nm_s_rad: np.ndarray
-    ki_vel_nm_rad: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    integral_limit_nm: np.ndarray = field(default_factory=lambda: np.full(6, np.inf))
+    ki_vel_nm_rad: np.ndarray | None = None
+    integral_limit_nm: np.ndarray | None = None
     inertia_kg_m2: np.ndarray | None = None
 
     def __post_init__(self):
         n = np.size(self.kp_pos_1_s)
+        if self.ki_vel_nm_rad is None:
+            object.__setattr__(self, "ki_vel_nm_rad", np.zeros(n))
+        if self.integral_limit_nm is None:
+            object.__setattr__(self, "integral_limit_nm", np.full(n, np.inf))
         for name in ("kp_pos_1_s", "kv_nm_s_rad", "ki_vel_nm_rad", "integral_limit_nm", "inertia_kg_m2"):
             value = getattr(self, name)
             if value is None:
@@ -160,15 +164,39 @@ class FeedForward:
         return tau + self.model.friction.torque(qd)
 
 
-def feedforward_model(nominal: RobotModel, kind: str, identified_path=None) -> RobotModel | None:
-    """The model behind the feed-forward ``kind`` ("identified", "nominal" or "none")."""
+def feedforward_model(nominal: RobotModel, kind: str, identified_path=None, cups=None) -> RobotModel | None:
+    """The model behind the feed-forward ``kind`` ("identified", "nominal" or "none").
+
+    ``cups`` (a ``scenario.CupSpec``) adds the cups to the tray as a rigid payload
+    (``with_cup_payload``): neither the URDF nor an identification run without cups knows them.
+    """
     if kind not in FEEDFORWARD_KINDS:
         raise ControlError(f"unknown feed-forward {kind!r} (known: {', '.join(FEEDFORWARD_KINDS)})")
     if kind == "none":
         return None
     if kind == "nominal":
-        return nominal
-    if identified_path is None:
+        model = nominal
+    elif identified_path is None:
         raise ControlError("feed-forward 'identified' needs an identified model file (--model)")
-    from .identified import identified_model
-    return identified_model(nominal, identified_path)
+    else:
+        from .identified import identified_model
+        model = identified_model(nominal, identified_path)
+    return model if cups is None else with_cup_payload(model, cups)
+
+
+def with_cup_payload(model: RobotModel, cups) -> RobotModel:
+    """A copy of ``model`` whose last link carries the cups (solid cylinders of the scenario's
+    mass, radius and height at the model's cup points): while they stick they load the tray as
+    a rigid payload. Added to the standard parameters, linear like eq. (1), so it works for
+    identified parameter vectors that are not physically consistent, too."""
+    r, h, m = cups.radius_m, cups.height_m, cups.mass_kg
+    inertia = np.diag([m * (3 * r * r + h * h) / 12.0] * 2 + [m * r * r / 2.0])
+    pi = model.standard_parameters()
+    last = model.model.njoints - 1
+    for f in model.cup_frames:
+        frame = model.model.frames[f]
+        if frame.parentJoint != last:
+            raise ControlError(f"cup frame {frame.name} is not on the last joint")
+        cup = frame.placement.act(pin.Inertia(m, np.zeros(3), inertia))
+        pi[10 * (last - 1):10 * last] += cup.toDynamicParameters()
+    return model.with_parameters(pi)

@@ -29,7 +29,7 @@ of p against their limits), ``success``, ``failure`` (None or the reason), ``rew
 ``t_s``, ``saturated_steps``.
 
 Render modes: "rgb_array" (TinyRenderer, headless) and "human" (PyBullet's GUI, paced to real
-time). Backends by name (``waiter_env.protocols``): "sim", "hil".
+time; needs a display, so a headless instance lists only "rgb_array" in its metadata). Backends by name (``waiter_env.protocols``): "sim", "hil".
 """
 from __future__ import annotations
 
@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from .backend import display_available
 from .control import CascadedPDGains, FeedForward, feedforward_model
 from .env_path import PathProjector
 from .env_reward import (RewardConfig, StepOutcome, TerminationConfig, failure_reason, is_success,
@@ -67,6 +68,7 @@ class EnvConfig:
         control_dt_s: action hold time, s; a whole number of plant steps.
         feedforward: "nominal", "identified" (needs identified_path) or "none" (PD alone).
         identified_path: identified.json for feedforward="identified".
+        cup_payload: the feed-forward model carries the cups as a rigid payload on the tray.
         gains: cascaded PD gains (None: the backend's defaults).
         start_noise_rad: half-width of a uniform perturbation of the start's q4..q6 (0: none).
         torque_offset: "none" or "gravity" (torque mode: add the gravity torque).
@@ -77,6 +79,7 @@ class EnvConfig:
     control_dt_s: float = 0.01
     feedforward: str = "nominal"
     identified_path: str | None = None
+    cup_payload: bool = True
     gains: CascadedPDGains | None = None
     start_noise_rad: float = 0.0
     torque_offset: str = "none"
@@ -123,9 +126,12 @@ class WaiterEnv(gym.Env):
         self.dt_s = self.backend.dt_s
         self.n_inner = self._inner_steps(self.config.control_dt_s)
         self.control_dt_s = self.n_inner * self.dt_s
-        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.control_dt_s))}
+        # "human" needs a display: on a headless machine this instance offers rgb_array only
+        modes = [m for m in self.metadata["render_modes"] if m != "human" or display_available()]
+        self.metadata = {**self.metadata, "render_modes": modes, "render_fps": int(round(1.0 / self.control_dt_s))}
+        cups = self.scenario.cups if self.config.cup_payload else None
         self.feedforward = FeedForward(feedforward_model(self.model, self.config.feedforward,
-                                                         self.config.identified_path))
+                                                         self.config.identified_path, cups=cups))
         self._inner_t = np.arange(self.n_inner) * self.dt_s
         self._set_limits()
         self._set_spaces()
@@ -222,8 +228,13 @@ class WaiterEnv(gym.Env):
         ratios = self._empty_ratios()
         ratios["jerk"] = np.abs(a)
         ratios["acc"] = np.abs(x_new[8:]) / self.acc_max
+        margin = self.config.termination.path_margin
+        s_end = x_new[0]
+        if not -margin <= s_end <= 1.0 + margin:
+            self._x = x_new  # the path ends there: nothing to track
+            return ratios, f"s = {s_end:.4f} left the path"
         try:
-            q, qd, qdd = joint_trajectory(self.model, self.path, xs)
+            q, qd, qdd = joint_trajectory(self.model, self.path, _at_path_ends(xs))
         except UnreachableError as exc:
             return ratios, f"the path point is out of reach: {exc}"
         self._x = x_new
@@ -310,3 +321,15 @@ class WaiterEnv(gym.Env):
         if getattr(self, "backend", None) is not None:
             self.backend.close()
             self.backend = None
+
+
+def _at_path_ends(xs: np.ndarray) -> np.ndarray:
+    """Chain states with s beyond [0, 1] (within the margin) pinned to the path's end at rest, so
+    that the reference the arm tracks stays consistent (the path is not defined beyond)."""
+    out = xs.copy()
+    beyond = (out[:, 0] < 0.0) | (out[:, 0] > 1.0)
+    if beyond.any():
+        out[beyond, 0] = np.clip(out[beyond, 0], 0.0, 1.0)
+        out[beyond, 4] = 0.0
+        out[beyond, 8] = 0.0
+    return out

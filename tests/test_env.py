@@ -1,0 +1,201 @@
+"""WaiterEnv: API checks, determinism, termination, and the paper's plan played as a policy."""
+import os
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import waiter_env
+from waiter_env.env import EnvConfig, EnvError, WaiterEnv
+from waiter_env.errors import BackendError
+from waiter_env.plant import MeasurementNoise
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_run import paper_plan  # noqa: E402  (the plan, solved once per session)
+
+
+@pytest.fixture(params=["jerk", "torque"])
+def action_mode(request):
+    return request.param
+
+
+def test_registered_with_a_time_limit():
+    env = gym.make(waiter_env.ENV_ID)
+    try:
+        assert env.spec.max_episode_steps == 400
+        assert isinstance(env.unwrapped, WaiterEnv) and env.unwrapped.action_mode == "jerk"
+    finally:
+        env.close()
+
+
+def test_gymnasium_and_sb3_checkers_pass(action_mode):
+    env = gym.make(waiter_env.ENV_ID, action_mode=action_mode, render_mode="rgb_array")
+    try:
+        gym_check_env(env.unwrapped)  # includes render() in rgb_array mode
+        sb3_check_env(env.unwrapped, warn=False)
+        frame = env.unwrapped.render()
+        assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    finally:
+        env.close()
+
+
+def test_observation_layout_at_the_start(scenario):
+    env = WaiterEnv(scenario)
+    try:
+        obs, info = env.reset(seed=0)
+        sl = env.obs_slices()
+        assert sum(s.stop - s.start for s in sl.values()) == obs.shape[0] == 3 + 9 + 12 + 8 + 1
+        assert np.array_equal(obs[sl["path"]], [0.0, 0.0, 0.0])
+        assert np.allclose(obs[sl["wrist"]][:3], obs[sl["joints"]][3:6])
+        assert np.abs(obs[sl["cups"]]).max() < 1e-6 and obs[sl["time"]][0] == 0.0
+        obs, *_ = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
+        assert abs(obs[sl["time"]][0] - 0.01) < 1e-9
+        assert np.isclose(obs[sl["path"]][2], 1000.0 * 0.01)  # s_ddot = jerk * dt
+    finally:
+        env.close()
+
+
+def rollout(env, seed, steps, actions):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for a in actions[:steps]:
+        obs, r, term, trunc, info = env.step(a)
+        out.append(np.concatenate([obs, [r, term], info["cup_slip_m"]]))
+        if term:
+            obs, _ = env.reset()
+            out.append(obs)
+    return np.concatenate(out)
+
+
+def test_same_seed_same_rollout_for_200_steps(scenario, action_mode):
+    """Start noise and measurement noise make the seed matter; two envs agree bit for bit."""
+    config = EnvConfig(start_noise_rad=0.02)
+    opts = {"noise": MeasurementNoise(q_std_rad=1e-5)}
+    envs = [WaiterEnv(scenario, action_mode, config=config, backend_options=opts) for _ in range(2)]
+    try:
+        n_act = envs[0].action_space.shape[0]
+        actions = 0.3 * np.random.default_rng(3).uniform(-1, 1, (200, n_act))
+        if action_mode == "jerk":
+            actions[:, 0] = np.abs(actions[:, 0])  # move forward along the path
+        first, second = (rollout(e, 11, 200, actions) for e in envs)
+        other = rollout(envs[0], 12, 5, actions)
+    finally:
+        for e in envs:
+            e.close()
+    assert np.array_equal(first, second)
+    assert not np.array_equal(first[:len(other)], other)
+
+
+def test_reset_after_an_episode_reproduces_the_seeded_start(scenario):
+    env = WaiterEnv(scenario, config=EnvConfig(start_noise_rad=0.02))
+    try:
+        start, _ = env.reset(seed=5)
+        first_step = env.step(np.full(4, 0.5))[0]
+        for _ in range(60):
+            *_, term, _, info = env.step(np.array([0.0, 0.0, 1.0, 0.0]))  # tilt the tray: cups slide
+            if term:
+                break
+        assert term and info["failure"] is not None
+        again, _ = env.reset(seed=5)
+        assert np.array_equal(start, again)
+        assert np.array_equal(first_step, env.step(np.full(4, 0.5))[0])
+    finally:
+        env.close()
+
+
+def test_tilting_the_tray_fast_makes_the_cups_slip_and_fail(scenario):
+    env = WaiterEnv(scenario)
+    try:
+        env.reset(seed=0)
+        for _ in range(100):
+            obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, 1.0, 0.0]))
+            if term:
+                break
+        assert term and not info["success"]
+        assert "cup" in info["failure"] and max(info["cup_slip_m"]) > 0.01 or "fell" in info["failure"]
+        assert info["reward_terms"]["terminal"] == -10.0 and r < -10.0
+    finally:
+        env.close()
+
+
+def test_leaving_the_path_backwards_fails_without_raising(scenario):
+    env = WaiterEnv(scenario)
+    try:
+        env.reset(seed=0)
+        for _ in range(50):
+            obs, r, term, trunc, info = env.step(np.array([-1.0, 0.0, 0.0, 0.0]))
+            if term:
+                break
+        assert term and "left the path" in info["failure"]
+    finally:
+        env.close()
+
+
+def test_torque_mode_zero_action_lets_the_arm_fall_and_gravity_offset_holds_it(scenario):
+    results = {}
+    for offset in ("none", "gravity"):
+        env = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset=offset))
+        try:
+            obs, _ = env.reset(seed=0)
+            q0 = obs[env.obs_slices()["joints"]][:6].copy()
+            for _ in range(15):
+                obs, *_ = env.step(np.zeros(6))
+            results[offset] = np.abs(obs[env.obs_slices()["joints"]][:6] - q0).max()
+            assert abs(obs[0]) < 0.05  # path state: the wrist near the path start, s ~ 0
+        finally:
+            env.close()
+    assert results["none"] > 0.05 and results["gravity"] < 0.01
+
+
+def test_bad_arguments_are_clear_errors(scenario):
+    with pytest.raises(EnvError, match="unknown action_mode 'velocity'"):
+        WaiterEnv(scenario, "velocity")
+    with pytest.raises(BackendError, match="unknown backend 'fpga'"):
+        WaiterEnv(scenario, backend="fpga")
+    with pytest.raises(EnvError, match="control_dt_s = 0.0101 s is not a whole number"):
+        WaiterEnv(scenario, config=EnvConfig(control_dt_s=0.0101))
+    env = WaiterEnv(scenario)
+    try:
+        env.reset(seed=0)
+        with pytest.raises(EnvError, match="action must be 4 finite numbers"):
+            env.step(np.array([np.nan, 0, 0, 0]))
+    finally:
+        env.close()
+
+
+@pytest.mark.skipif(bool(os.environ.get("DISPLAY")), reason="checks the headless refusal")
+def test_human_mode_without_display_is_refused(scenario):
+    with pytest.raises(BackendError, match="needs a display"):
+        WaiterEnv(scenario, render_mode="human")
+
+
+def test_planned_trajectory_policy_succeeds_at_the_plans_t_e(scenario):
+    """The paper's plan replayed by PlannedTrajectoryPolicy: success within one control step of t_e."""
+    from planners.policies import PlannedTrajectoryPolicy
+
+    plan = paper_plan()
+    env = gym.make(waiter_env.ENV_ID)
+    try:
+        policy = PlannedTrajectoryPolicy(plan, env.unwrapped.control_dt_s)
+        obs, _ = env.reset(seed=0, options=policy.reset_options())
+        total, terms = 0.0, {}
+        for _ in range(400):
+            obs, r, term, trunc, info = env.step(policy.act(obs))
+            total += r
+            terms = {k: terms.get(k, 0.0) + v for k, v in info["reward_terms"].items()}
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    assert info["success"], info["failure"]
+    assert abs(info["t_s"] - plan.t_e) <= env.unwrapped.control_dt_s + 1e-9
+    assert max(info["cup_slip_m"]) < 2e-3
+    # the documented reward: 10 for the path, 10 for success, -1 per second, -1 per mm of slip
+    assert abs(terms["progress"] - 10.0) < 10 * 1e-3 and terms["terminal"] == 10.0
+    assert abs(terms["time"] + info["t_s"]) < 1e-6
+    assert abs(terms["slip"] + sum(info["cup_slip_m"]) / 1e-3) < 0.5  # slip can also recede
+    assert -0.5 < terms["limits"] <= 0.0 and abs(total - sum(terms.values())) < 1e-9

@@ -1,0 +1,132 @@
+"""Executing plans in the plant: the paper's plan with FF + PD, nominal and identified FF, PD alone."""
+import functools
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from waiter_env.backend import SimBackend
+from waiter_env.control import FeedForward, feedforward_model
+from waiter_env.run import execute_plan
+from waiter_env.scenario import load_scenario
+from waiter_env.trajectory import Trajectory
+
+IDENTIFIED = Path(__file__).resolve().parents[1] / "logs" / "identified.json"
+
+
+@functools.lru_cache(maxsize=1)
+def paper_plan() -> Trajectory:
+    """The time-optimal plan of the paper's scenario (planners.ocp, ~10 s), once per session."""
+    ocp = pytest.importorskip("planners.ocp")
+    return ocp.plan(load_scenario(), options=ocp.OcpOptions(progress=False))
+
+
+@functools.lru_cache(maxsize=4)
+def paper_run(kind: str):
+    """The paper's plan executed in the plant with feed-forward ``kind``: (trace, summary)."""
+    scenario = load_scenario()
+    plan = paper_plan()
+    model = feedforward_model(scenario.robot_model(), kind, IDENTIFIED if kind == "identified" else None,
+                              cups=scenario.cups)
+    with SimBackend(scenario, q0=plan.q[0]) as backend:
+        trace = execute_plan(plan, backend, FeedForward(model), settle_s=0.1, progress=False)
+    return trace, trace.summary(scenario.limits.tau_max_nm)
+
+
+def test_paper_plan_with_feedforward_tracks_within_a_milliradian_below_the_torque_limit():
+    trace, summary = paper_run("nominal")
+    assert max(summary["max_tracking_error_rad"]) < 1e-3
+    assert summary["torque_within_limit"] and summary["saturated_steps"] == 0
+    assert max(summary["max_torque_ratio"]) > 0.4  # the plan does load the arm
+    # the plant's contact integration creeps (test_slip_is_an_integration_artifact_of_the_plant_step)
+    assert max(summary["max_cup_slip_m"]) < 2e-3
+
+
+@pytest.mark.skipif(not IDENTIFIED.is_file(), reason="logs/identified.json: run `waiter identify` first")
+def test_paper_plan_with_identified_feedforward_tracks_within_a_milliradian():
+    _, summary = paper_run("identified")
+    assert max(summary["max_tracking_error_rad"]) < 1e-3
+    assert summary["torque_within_limit"]
+    assert max(summary["max_cup_slip_m"]) < 2e-3
+
+
+def test_pd_alone_tracks_at_least_five_times_worse():
+    """Sect. 2.2: PD-joint control alone cannot track the demanding trajectory."""
+    _, ff = paper_run("nominal")
+    _, pd = paper_run("none")
+    assert max(pd["max_tracking_error_rad"]) >= 5 * max(ff["max_tracking_error_rad"])
+    assert max(pd["rms_tracking_error_rad"]) >= 5 * max(ff["rms_tracking_error_rad"])
+
+
+@pytest.mark.slow
+def test_slip_is_an_integration_artifact_of_the_plant_step():
+    """The same plan at a 200 us plant step: the slip halves (first order in dt) and every cup
+    stays within 1 mm, so the 400 us creep is PyBullet's, not the controller's."""
+    base = load_scenario()
+    plan = paper_plan()
+    fine = base.replace(plant__dt_s=2e-4)
+    fine_plan = Trajectory.from_nodes(base.robot_model(), fine.wrist_path(), plan.t_nodes, plan.x_nodes,
+                                      plan.u, 2e-4)
+    model = feedforward_model(fine.robot_model(), "nominal", cups=fine.cups)
+    with SimBackend(fine, q0=fine_plan.q[0]) as backend:
+        trace = execute_plan(fine_plan, backend, FeedForward(model), settle_s=0.1, progress=False)
+    slip_fine = trace.cup_slip_m.max(axis=0)
+    slip_coarse = np.array(paper_run("nominal")[1]["max_cup_slip_m"])
+    assert np.all(slip_fine < 1e-3)
+    assert np.allclose(slip_fine / slip_coarse, 0.5, atol=0.1)
+
+
+def small_plan_file(tmp_path, scenario, model):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_trajectory import small_plan
+    plan = small_plan(scenario, model, n=20, t_e=2.0)
+    plan.meta["scenario"] = scenario.to_dict()
+    plan.save(tmp_path / "plan.npz")
+    return tmp_path / "plan.npz"
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "waiter_cli", *args], capture_output=True, text=True)
+
+
+def test_waiter_run_writes_trace_summary_and_plots(tmp_path, scenario, model):
+    plan_path = small_plan_file(tmp_path, scenario, model)
+    out = tmp_path / "run"
+    result = cli("run", str(plan_path), "--out", str(out), "--settle", "0.05", "--compare")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "run.json").read_text())
+    assert summary["feedforward"] == "nominal"
+    assert len(summary["max_tracking_error_rad"]) == 6 and len(summary["max_cup_slip_m"]) == 4
+    assert max(summary["max_tracking_error_rad"]) < 1e-3 and summary["saturated_steps"] == 0
+    with np.load(out / "run_trace.npz") as trace:
+        n = len(trace["t"])
+        assert trace["q"].shape == (n, 6) and trace["tau"].shape == (n, 6) and trace["tau_ff"].shape == (n, 6)
+        assert trace["cups_E"].shape == (n, 4, 3)
+        assert np.allclose(trace["q"][0], Trajectory.load(plan_path).q[0])
+        assert np.allclose(trace["cups_E"][0], scenario.cups.positions_m, atol=1e-3)
+    for name in ("run_torques.png", "run_tracking_error.png", "run_slip.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    compare = json.loads((out / "compare.json").read_text())
+    assert set(compare) == {"nominal", "none"}
+    assert max(compare["none"]["max_tracking_error_rad"]) > max(compare["nominal"]["max_tracking_error_rad"])
+    assert not list(out.rglob(".*part*"))
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr without PyBullet's import banner (printed by its C module, not by us)."""
+    return [line for line in stderr.strip().splitlines() if not line.startswith("pybullet build time")]
+
+
+def test_waiter_run_bad_input_is_one_line(tmp_path, scenario, model):
+    result = cli("run", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "trajectory file not found" in result.stderr
+    assert len(error_lines(result.stderr)) == 1 and "Traceback" not in result.stderr
+    plan_path = small_plan_file(tmp_path, scenario, model)
+    result = cli("run", str(plan_path), "--feedforward", "identified", "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "needs an identified model file" in result.stderr
+    result = cli("run", str(plan_path), "--backend", "fpga", "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "unknown backend 'fpga'" in result.stderr
+    assert not (tmp_path / "o" / "run.json").exists()
