@@ -89,6 +89,7 @@ class _Params:
     profile_decel_rad_s2: float = 5.0
     rated_torque_nm: float = 1.0
     max_torque_permille: int = 4000
+    tau_limit_nm: float = 4.0
     pos_min_rad: float = -np.inf
     pos_max_rad: float = np.inf
     loss_limit: int = 3
@@ -159,6 +160,7 @@ class DriveEmulator:
         self._fresh_objs: set[int] = set()
         self._cyclic_objs: set[int] = set()
         self._k0, self._k1 = _Knot(q0_rad), _Knot(q0_rad)
+        self._table = None
         self._phase_steps = 0
         self._steps_per_cycle = 5
         self._missed_in_row = 0
@@ -253,6 +255,7 @@ class DriveEmulator:
             p.loss_limit = max(1, int(value))
         elif index == 0x2021:
             p.loss_reaction = int(value)
+        p.tau_limit_nm = p.max_torque_permille * 1e-3 * p.rated_torque_nm
 
     def _on_read(self, index, subindex, od):
         if index == 0x6041:
@@ -323,6 +326,7 @@ class DriveEmulator:
         tau0 = self._rx[0x60B2] * 1e-3 * self.p.rated_torque_nm if 0x60B2 in self._rx else self._hold_tau_nm
         self._k1 = _Knot(self.q_rad, 0.0, tau0)
         self._k0 = self._k1
+        self._table = None
         self._hold_tau_nm = tau0
         self._fresh_objs = set()
         self._missed_in_row, self._since_sync_steps, self._fe_time_s = 0, 0, 0.0
@@ -442,6 +446,7 @@ class DriveEmulator:
             self._target_tau = rx[0x6071] * 1e-3 * rated
         self._k0 = k1
         self._k1 = _Knot(min(max(pos, self.p.pos_min_rad), self.p.pos_max_rad), vel, tau)
+        self._table = None
         complete = self._cyclic_objs <= fresh
         self._fresh_objs = set()
         if complete:
@@ -463,22 +468,34 @@ class DriveEmulator:
             tau = self._ramp(q_rad, qd_rad_s)
         else:
             tau = self._brake(q_rad, qd_rad_s)
-        limit = self.p.max_torque_permille * 1e-3 * self.p.rated_torque_nm
+        limit = self.p.tau_limit_nm
         self.tau_nm = min(max(tau, -limit), limit)
         return self.tau_nm
 
     def _reference(self) -> tuple[float, float, float]:
-        k0, k1, T, n = self._k0, self._k1, self.p.cycle_s, self._steps_per_cycle
+        """The demand (position, velocity, torque) of this loop step between the two knots."""
         i = self._phase_steps
         self._phase_steps += 1
-        if i >= n:  # SYNC is late: continue at the last knot's velocity
-            dt = (i - n) * self.dt_s
-            return k1.pos_rad + k1.vel_rad_s * dt, k1.vel_rad_s, k1.tau_nm
-        s = i / n
-        s2, s3 = s * s, s * s * s
-        pos = ((2 * s3 - 3 * s2 + 1) * k0.pos_rad + (s3 - 2 * s2 + s) * T * k0.vel_rad_s
-               + (-2 * s3 + 3 * s2) * k1.pos_rad + (s3 - s2) * T * k1.vel_rad_s)
-        return pos, k0.vel_rad_s + s * (k1.vel_rad_s - k0.vel_rad_s), k0.tau_nm + s * (k1.tau_nm - k0.tau_nm)
+        if i < self._steps_per_cycle:
+            if self._table is None:
+                self._table = self._interpolate()
+            return self._table[i]
+        k1 = self._k1  # SYNC is late: continue at the last knot's velocity
+        dt = (i - self._steps_per_cycle) * self.dt_s
+        return k1.pos_rad + k1.vel_rad_s * dt, k1.vel_rad_s, k1.tau_nm
+
+    def _interpolate(self) -> list[tuple[float, float, float]]:
+        """The demands of the cycle's loop steps: cubic Hermite position (slopes: the velocity
+        offsets), linear velocity and torque offsets."""
+        k0, k1, T, n = self._k0, self._k1, self.p.cycle_s, self._steps_per_cycle
+        out = []
+        for i in range(n):
+            s = i / n
+            s2, s3 = s * s, s * s * s
+            pos = ((2 * s3 - 3 * s2 + 1) * k0.pos_rad + (s3 - 2 * s2 + s) * T * k0.vel_rad_s
+                   + (-2 * s3 + 3 * s2) * k1.pos_rad + (s3 - s2) * T * k1.vel_rad_s)
+            out.append((pos, k0.vel_rad_s + s * (k1.vel_rad_s - k0.vel_rad_s), k0.tau_nm + s * (k1.tau_nm - k0.tau_nm)))
+        return out
 
     def _operate(self, q: float, qd: float) -> float:
         self._since_sync_steps += 1
