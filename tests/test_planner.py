@@ -112,3 +112,15 @@ def test_cli_bad_input_leaves_no_plan(tmp_path, capsys, scenario):
     assert not (out / "plan.npz").exists() and not (out / "plan.json").exists()
     assert waiter_cli.main(["plan", "--mu", "-0.3", "--out", str(out)]) == 2
     assert "--mu must be > 0" in capsys.readouterr().err
+
+
+def test_cli_writes_plan_and_figures(tmp_path, capsys):
+    out = tmp_path / "plan"
+    assert waiter_cli.main(["plan", "--out", str(out), "--intervals", "80", "--no-level-check"]) == 0
+    traj = Trajectory.load(out / "plan.npz")
+    assert traj.meta["solver"]["success"] and traj.meta["ocp"]["n_intervals"] == 80
+    assert traj.meta["model"] == "nominal" and traj.meta["level_tray"]["ocp_t_e"] is None
+    assert traj.t_e < traj.meta["level_tray"]["toppra_t_e"]
+    for name in ("velocities", "torques", "cups", "path_wrist", "tilt"):
+        assert (out / f"plan_{name}.png").stat().st_size > 10_000
+    assert "t_e =" in capsys.readouterr().out
