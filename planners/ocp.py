@@ -125,7 +125,10 @@ class WaiterOcp:
         self.n = self.options.n_intervals or scenario.ocp.n_intervals
         self.k_jerk = scenario.ocp.k_jerk if self.options.k_jerk is None else self.options.k_jerk
         self.path = scenario.wrist_path()
-        self.robot = SymbolicRobot(self.model)
+        try:
+            self.robot = SymbolicRobot(self.model)
+        except ValueError as exc:
+            raise PlanningError(f"the robot model's dynamics cannot be used: {exc}") from None
         self.spath = SymbolicPath(self.path)
         q123_0 = self.model.ik_wrist(self.path.position(0.0))
         self.wrist_start = self.model.level_tray_wrist(q123_0)

@@ -80,8 +80,12 @@ class SymbolicRobot:
         self.model = model
         pm = model.model
         self.parameters = np.asarray(model.standard_parameters() if parameters is None else parameters, float)
-        if self.parameters.shape != (N_LINK_PARAMS * N_JOINTS + 2 * N_JOINTS,) or not np.all(np.isfinite(self.parameters)):
-            raise ValueError(f"need 72 finite standard parameters, got shape {self.parameters.shape}")
+        if self.parameters.shape != (N_LINK_PARAMS * N_JOINTS + 2 * N_JOINTS,):
+            raise ValueError(f"need 72 standard parameters, got shape {self.parameters.shape}")
+        bad = np.flatnonzero(~np.isfinite(self.parameters))
+        if bad.size:
+            raise ValueError(f"standard parameter {bad[0]} is {self.parameters[bad[0]]} (a massless body "
+                             f"in a pinocchio Inertia?); pass the parameter vector explicitly")
         self.parents = [int(pm.parents[i]) for i in range(1, pm.njoints)]
         self.axes = [joint_axis(pm.joints[i]) for i in range(1, pm.njoints)]
         self.placements = [(ca.DM(pm.jointPlacements[i].rotation), ca.DM(pm.jointPlacements[i].translation))
