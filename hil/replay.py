@@ -164,15 +164,36 @@ def read_log(path: str | Path) -> list[can.Message]:
         raise ReplayError(f"{path}: not a readable CAN log ({type(exc).__name__}: {exc})") from None
 
 
+def start_pose_from_log(frames, node_ids=NODE_IDS):
+    """The start pose (6,) rad from the first target position (RPDO2) of each drive in a log, or
+    None if one is missing. It carries the 1 urad quantisation of 0x607A: for a bit-identical
+    trace pass the plan's exact start instead."""
+    import struct
+
+    from .units import POSITION_UNIT_RAD
+
+    first = {}
+    for m in frames:
+        node = m.arbitration_id - 0x300
+        if node in node_ids and node not in first and len(m.data) == 8:
+            first[node] = struct.unpack_from("<i", bytes(m.data))[0] * POSITION_UNIT_RAD
+    return np.array([first[n] for n in node_ids]) if len(first) == len(node_ids) else None
+
+
 def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=None, gains=None,
                progress: bool = True, can_log: str | None = None) -> ReplayResult:
-    """Feed the master's frames of a CAN log to fresh drives on a fresh plant (module docstring)."""
+    """Feed the master's frames of a CAN log to fresh drives on a fresh plant (module docstring).
+
+    The plant starts at ``q0``; by default at the log's first target positions (1 urad steps),
+    else at the path start."""
     from waiter_env.plant import default_start
 
     out_dir = Path(out_dir)
     frames = [m for m in read_log(log_file) if not from_drive(m.arbitration_id) and not m.is_error_frame]
     if not frames:
         raise ReplayError(f"{log_file}: no frames from a master to replay")
+    if q0 is None:
+        q0 = start_pose_from_log(frames)
     q0 = default_start(scenario) if q0 is None else q0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", BusLoadWarning)
