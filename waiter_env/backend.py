@@ -65,10 +65,13 @@ class SimBackend:
         """k inner steps of tau_ff[i] + cascaded PD towards (q_ref[i], qd_ref[i]); arrays (k, 6)."""
         k = len(q_ref)
         out_q, out_qd, out_tau = np.empty((k, 6)), np.empty((k, 6)), np.empty((k, 6))
-        plant, torque = self.plant, self.pd.torque
+        plant, law = self.plant, self.pd.block_law(q_ref, qd_ref, tau_ff)
         for i in range(k):
             q, qd = self._measured()
-            plant.step(tau_ff[i] + torque(q_ref[i], qd_ref[i], q, qd))
+            if law is None:
+                plant.step(tau_ff[i] + self.pd.torque(q_ref[i], qd_ref[i], q, qd))
+            else:  # the same law with the reference terms computed for the whole block at once
+                plant.step(law[0][i] - law[1] * q - law[2] * qd)
             out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
         return self._block(out_q, out_qd, out_tau)
 

@@ -143,6 +143,14 @@ class CascadedPD:
         self.integral_nm = np.clip(self.integral_nm + self._ki * e_v * self.dt_s, -self._lim, self._lim)
         return self._kv * e_v + self.integral_nm
 
+    def block_law(self, q_ref, qd_ref, tau_ff):
+        """For a block of references (k, 6) without integral action: (offset (k, 6), K_q, K_qd) with
+        tau_ff[i] + torque(q_ref[i], qd_ref[i], q, qd) = offset[i] - K_q q - K_qd qd, or None if
+        the loop has an integral (then call ``torque`` step by step)."""
+        if self._use_integral:
+            return None
+        return tau_ff + self._kv * (qd_ref + self._kp * q_ref), self._kv * self._kp, self._kv
+
 
 class FeedForward:
     """Motor torques for a desired motion from a model, eq. (11); ``model=None`` gives zeros.

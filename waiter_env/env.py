@@ -133,6 +133,7 @@ class WaiterEnv(gym.Env):
         self.feedforward = FeedForward(feedforward_model(self.model, self.config.feedforward,
                                                          self.config.identified_path, cups=cups))
         self._inner_t = np.arange(self.n_inner) * self.dt_s
+        self._chain_x, self._chain_u = chain_matrices(self._inner_t)
         self._set_limits()
         self._set_spaces()
         self._projector = PathProjector(self.path) if action_mode == "torque" else None
@@ -223,7 +224,7 @@ class WaiterEnv(gym.Env):
     # --- the two action modes ---------------------------------------------------------------
     def _step_jerk(self, a: np.ndarray):
         u = a * self.jerk_max
-        xs = propagate(self._x[None, :], u[None, :], self._inner_t)
+        xs = self._chain_x @ self._x + self._chain_u @ u  # propagate() at the inner times, exact
         x_new = propagate(self._x, u, self.control_dt_s)
         ratios = self._empty_ratios()
         ratios["jerk"] = np.abs(a)
@@ -333,3 +334,11 @@ def _at_path_ends(xs: np.ndarray) -> np.ndarray:
         out[beyond, 4] = 0.0
         out[beyond, 8] = 0.0
     return out
+
+
+def chain_matrices(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 12, 12) and (k, 12, 4): x(t_i) = Phi_i x0 + Gamma_i u, eq. (22) solved exactly."""
+    eye = np.eye(12)
+    phi = np.stack([propagate(eye, np.zeros((12, 4)), np.full(12, t)).T for t in t_s])
+    gamma = np.stack([propagate(np.zeros((4, 12)), np.eye(4), np.full(4, t)).T for t in t_s])
+    return phi, gamma
