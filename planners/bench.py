@@ -1,0 +1,506 @@
+"""The planner-vs-RL benchmark (``waiter bench``): four methods on the same scenarios and seeds.
+
+Methods, all played in WaiterEnv's "jerk" mode on the same plant:
+  planner  the time-optimal plan (planners.ocp.plan), replanned for every scenario, replayed by
+           ``PlannedTrajectoryPolicy``;
+  toppra   the TOPP-RA level-tray s(t) (planners.toppra_baseline), replanned for every scenario,
+           replayed the same way (its s_ddot jumps: the env's jerk limit rounds them off);
+  rl       the trained policy (default: the shipped PPO policy, ``planners.rl.SHIPPED_POLICY``);
+  naive    a level-tray motion at a constant, low speed with smooth (jerk-continuous) ramps, its
+           duration fixed once on the nominal scenario so that every cup sticks with margin
+           (stick ratio <= ``naive_stick_ratio`` at mu - 15 %) and velocities and torques stay
+           below ``naive_limit_ratio`` of their limits. It is not replanned.
+
+Scenario families:
+  paper       the paper's scenario, N episodes (the plant is deterministic: they repeat);
+  randomized  N seeded draws around it: mu x U(0.85, 1.15); each cup's (x, y) in E shifted by
+              U(-10, 10) mm; every link's mass and inertia (URDF) x U(0.9, 1.1) independently,
+              and the cup mass (the payload) x U(0.9, 1.1).
+The planners see the scenario as a user would know it: the true mu and cup positions, but the
+nominal masses; the plant runs the true masses. The env's feed-forward (eq. 11) is likewise the
+nominal model plus nominal cups (written as an identified-model file, see ``controller_model``).
+
+Per episode: success (s = 1 at rest, every cup within 2 mm, WaiterEnv's criterion), t_e (the
+time of success), the largest cup slip, the largest constraint ratio (joint velocity, torque and
+non-slip eq. (18) against the full limits, and the chain's acceleration and jerk against theirs),
+and the energy, the integral of sum_j tau_j^2 over the episode (N^2 m^2 s).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+from waiter_env.atomic import atomic_path, write_json
+from waiter_env.control import with_cup_payload
+from waiter_env.env import EnvConfig, WaiterEnv
+from waiter_env.errors import WaiterError
+from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
+from waiter_env.trajectory import Trajectory
+
+METHODS = ("planner", "toppra", "rl", "naive")
+FAMILIES = ("paper", "randomized")
+NODE_DT_S = 0.002  # node spacing of the level-tray trajectories built from s(t)
+
+
+class BenchError(WaiterError, ValueError):
+    """A benchmark option is out of range."""
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What ``run_bench`` runs (see the module docstring)."""
+
+    episodes: int = 20
+    seed: int = 0
+    policy: str | None = None
+    scenario: str = str(PAPER_SCENARIO)
+    families: tuple[str, ...] = FAMILIES
+    methods: tuple[str, ...] = METHODS
+    mu_spread: float = 0.15
+    cup_shift_m: float = 0.010
+    mass_spread: float = 0.10
+    naive_stick_ratio: float = 0.5
+    naive_limit_ratio: float = 0.5
+    max_steps: int = 1000  # control steps per episode (10 s)
+    progress: bool = True
+
+    @classmethod
+    def from_cli(cls, episodes: int, seed: int, policy, scenario: str, families: str, methods: str | None):
+        fam = tuple(f.strip() for f in families.split(",") if f.strip())
+        meth = METHODS if methods is None else tuple(m.strip() for m in methods.split(",") if m.strip())
+        config = cls(episodes=episodes, seed=seed, policy=None if policy is None else str(policy),
+                     scenario=str(scenario), families=fam, methods=meth)
+        config.check()
+        return config
+
+    def check(self) -> None:
+        if self.episodes < 1:
+            raise BenchError(f"--episodes must be >= 1, got {self.episodes}")
+        bad = [f for f in self.families if f not in FAMILIES] or ([] if self.families else ["(none)"])
+        if bad:
+            raise BenchError(f"unknown scenario family {bad[0]!r} (known: {', '.join(FAMILIES)})")
+        bad = [m for m in self.methods if m not in METHODS] or ([] if self.methods else ["(none)"])
+        if bad:
+            raise BenchError(f"unknown method {bad[0]!r} (known: {', '.join(METHODS)})")
+        if self.policy is not None and not Path(self.policy).is_file():
+            raise BenchError(f"policy file not found: {self.policy}")
+        load_scenario(self.scenario)
+
+
+# --- scenarios -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Variant:
+    """One scenario draw: factors and shifts applied to the nominal scenario (1 / 0: none)."""
+
+    family: str
+    index: int
+    mu_factor: float = 1.0
+    cup_shift_m: tuple = ()  # (n_cups, 2) x, y shifts in E, m
+    link_mass_factors: tuple = ()  # one per URDF link with an inertial
+    payload_factor: float = 1.0
+
+    @property
+    def perturbed(self) -> bool:
+        return self.family != "paper"
+
+
+def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
+    """The episodes' scenarios, family by family; the randomized ones from one seeded generator."""
+    rng = np.random.default_rng(config.seed)
+    n_links = len(_inertial_links(nominal.urdf))
+    out = []
+    for family in config.families:
+        for k in range(config.episodes):
+            if family == "paper":
+                out.append(Variant("paper", k))
+                continue
+            out.append(Variant(
+                "randomized", k,
+                mu_factor=float(rng.uniform(1 - config.mu_spread, 1 + config.mu_spread)),
+                cup_shift_m=tuple(map(tuple, rng.uniform(-config.cup_shift_m, config.cup_shift_m,
+                                                         (nominal.cups.count, 2)))),
+                link_mass_factors=tuple(rng.uniform(1 - config.mass_spread, 1 + config.mass_spread, n_links)),
+                payload_factor=float(rng.uniform(1 - config.mass_spread, 1 + config.mass_spread))))
+    return out
+
+
+def _inertial_links(urdf: Path) -> list:
+    return [link for link in ET.parse(urdf).getroot().findall("link") if link.find("inertial") is not None]
+
+
+def scaled_urdf(urdf: Path, factors, out: Path) -> Path:
+    """A copy of the URDF with link i's mass and inertia tensor times factors[i] (centre of mass kept)."""
+    tree = ET.parse(urdf)
+    links = [link for link in tree.getroot().findall("link") if link.find("inertial") is not None]
+    for link, k in zip(links, factors):
+        inertial = link.find("inertial")
+        mass = inertial.find("mass")
+        mass.set("value", repr(float(mass.get("value")) * k))
+        inertia = inertial.find("inertia")
+        for name in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"):
+            inertia.set(name, repr(float(inertia.get(name)) * k))
+    with atomic_path(out) as tmp:
+        tree.write(tmp, encoding="unicode")
+    return out
+
+
+def variant_scenarios(nominal: Scenario, v: Variant, workdir: Path) -> tuple[Scenario, Scenario]:
+    """(known, true): the scenario the planners see and the one the plant runs."""
+    if not v.perturbed:
+        return nominal, nominal
+    cups = np.asarray(nominal.cups.positions_m, float).copy()
+    cups[:, :2] += np.asarray(v.cup_shift_m)
+    known = nominal.replace(cups__mu=nominal.cups.mu * v.mu_factor, cups__positions_m=cups)
+    urdf = scaled_urdf(nominal.urdf, v.link_mass_factors, workdir / f"{v.family}_{v.index:03d}.urdf")
+    true = known.replace(robot__urdf=str(urdf.resolve()), cups__mass_kg=nominal.cups.mass_kg * v.payload_factor)
+    return known, true
+
+
+def controller_model(known: Scenario, path: Path) -> Path:
+    """The feed-forward's belief: the known scenario's nominal model carrying the nominal cups,
+    written as an identified-model file (``standard_equivalent``) for EnvConfig(feedforward="identified")."""
+    model = with_cup_payload(known.robot_model(), known.cups)
+    write_json(path, {"standard_equivalent": model.standard_parameters().tolist(),
+                      "note": "nominal parameters with the cups as a rigid payload (waiter bench)"})
+    return path
+
+
+# --- trajectories for the level-tray methods ----------------------------------------------
+def level_tray_trajectory(scenario: Scenario, model, level_path, t_e: float, sample, meta: dict) -> Trajectory:
+    """A Trajectory of the level-tray path for s(t) given by ``sample(t) -> (s, sd, sdd)``.
+
+    Nodes every ``NODE_DT_S``: p = (s, q4..q6) with the wrist from the level-tray IK and its exact
+    rates; the jerk of each interval is the change of p_ddot across it (eq. 22 between nodes).
+    """
+    n = max(2, int(np.ceil(t_e / NODE_DT_S)))
+    t = np.linspace(0.0, t_e, n + 1)
+    s, sd, sdd = sample(t)
+    q, qd, qdd = level_path.joint_motion(s, sd, sdd)
+    x = np.column_stack([s, q[:, 3:], sd, qd[:, 3:], sdd, qdd[:, 3:]])
+    x[-1, 0], x[-1, 4:] = 1.0, 0.0
+    u = np.diff(x[:, 8:], axis=0) / np.diff(t)[:, None]
+    return Trajectory.from_nodes(model, scenario.wrist_path(), t, x, u, scenario.plant.dt_s, meta)
+
+
+def smooth_cruise(T: float, ramp_fraction: float = 0.25):
+    """s(t) on [0, T]: constant speed with jerk-continuous ramps (acceleration 1 - cos) of
+    ramp_fraction * T at both ends, from rest at s = 0 to rest at s = 1."""
+    Tr = ramp_fraction * T
+    v = 1.0 / (T - Tr)
+
+    def up(t):  # the ramp from rest: s, sd, sdd at 0 <= t <= Tr
+        w = 2 * np.pi / Tr
+        sdd = v / Tr * (1 - np.cos(w * t))
+        sd = v / Tr * (t - np.sin(w * t) / w)
+        s = v / Tr * (t * t / 2 + (np.cos(w * t) - 1) / (w * w))
+        return s, sd, sdd
+
+    def sample(t):
+        t = np.clip(np.asarray(t, float), 0.0, T)
+        s1, sd1, sdd1 = up(np.minimum(t, Tr))
+        s3, sd3, sdd3 = up(np.minimum(T - t, Tr))
+        cruise = (t > Tr) & (t < T - Tr)
+        s = np.where(t <= Tr, s1, np.where(cruise, v * Tr / 2 + v * (t - Tr), 1.0 - s3))
+        sd = np.where(t <= Tr, sd1, np.where(cruise, v, sd3))
+        sdd = np.where(t <= Tr, sdd1, np.where(cruise, 0.0, -sdd3))
+        return s, sd, sdd
+
+    return sample
+
+
+def naive_duration(scenario: Scenario, model, level_path, config: BenchConfig, step_s: float = 0.25,
+                   t_max_s: float = 9.0) -> tuple[float, dict]:
+    """The shortest T (multiple of step_s) whose smooth cruise keeps every cup's stick ratio at
+    mu x (1 - mu_spread) and every velocity and torque ratio below the naive margins."""
+    lim = scenario.limits
+    mu_low = scenario.cups.mu * (1 - config.mu_spread)
+    for T in np.arange(1.0, t_max_s + 1e-9, step_s):
+        t = np.linspace(0.0, T, 801)
+        q, qd, qdd = level_path.joint_motion(*smooth_cruise(T)(t))
+        f = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
+        stick = float((np.hypot(f[..., 0], f[..., 1]) / (mu_low * f[..., 2])).max())
+        qd_ratio = float((np.abs(qd) / np.asarray(lim.qd_max_rad_s)).max())
+        tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
+        tau_ratio = float((np.abs(tau) / np.asarray(lim.tau_max_nm)).max())
+        if stick <= config.naive_stick_ratio and max(qd_ratio, tau_ratio) <= config.naive_limit_ratio:
+            return float(T), {"stick_ratio_at_mu_low": stick, "qd_ratio": qd_ratio, "tau_ratio": tau_ratio}
+    raise BenchError(f"no naive duration up to {t_max_s} s keeps the stick ratio below {config.naive_stick_ratio}")
+
+
+# --- episodes ------------------------------------------------------------------------------
+class EnergyMeter:
+    """Wraps a backend (``waiter_env.protocols.Backend``) and integrates sum_j tau_j^2 dt over every
+    block it runs; everything else passes through to the real backend."""
+
+    def __init__(self, backend):
+        self._backend = backend
+        self.energy = 0.0
+
+    def __getattr__(self, name):
+        return getattr(self._backend, name)
+
+    def reset(self, seed=None, q0=None):
+        self.energy = 0.0
+        return self._backend.reset(seed=seed, q0=q0)
+
+    def _count(self, block):
+        self.energy += float(np.sum(block.tau_nm ** 2)) * self._backend.dt_s
+        return block
+
+    def track(self, q_ref, qd_ref, tau_ff):
+        return self._count(self._backend.track(q_ref, qd_ref, tau_ff))
+
+    def apply_torque(self, tau, n_steps):
+        return self._count(self._backend.apply_torque(tau, n_steps))
+
+
+@dataclass
+class Episode:
+    """One method on one scenario draw."""
+
+    method: str
+    family: str
+    index: int
+    success: bool
+    t_e_s: float | None
+    max_slip_m: float
+    max_ratio: float
+    energy_nm2s: float
+    episode_return: float
+    failure: str | None
+    ratios: dict = field(default_factory=dict)
+    planned_t_e_s: float | None = None  # the motion's own duration (plans), s
+
+
+def run_episode(env: gym.Env, policy, method: str, v: Variant, seed: int, reset_options=None) -> Episode:
+    """Play ``policy`` in ``env`` (a TimeLimit over WaiterEnv whose backend is an EnergyMeter)."""
+    obs, info = env.reset(seed=seed, options=reset_options)
+    slip, total = 0.0, 0.0
+    family_max = {k: 0.0 for k in ("qd", "tau", "stick", "acc", "jerk")}
+    term = trunc = False
+    while not (term or trunc):
+        obs, r, term, trunc, info = env.step(policy.act(obs))
+        total += r
+        slip = max(slip, float(np.max(info["cup_slip_m"], initial=0.0)))
+        for k in family_max:
+            family_max[k] = max(family_max[k], float(np.max(info["constraint_ratios"][k], initial=0.0)))
+    failure = info["failure"] or (None if info["success"] else "time limit: not at rest at s = 1")
+    return Episode(method, v.family, v.index, bool(info["success"]), float(info["t_s"]) if info["success"] else None,
+                   slip, max(family_max.values()), env.unwrapped.backend.energy, total, failure, family_max)
+
+
+def failed_episode(method: str, v: Variant, reason: str) -> Episode:
+    """A method that could not produce a motion for this scenario (planning failed)."""
+    return Episode(method, v.family, v.index, False, None, float("nan"), float("nan"), float("nan"),
+                   float("nan"), reason)
+
+
+class Methods:
+    """Builds each method's policy for a scenario draw; plans are cached per known scenario."""
+
+    def __init__(self, config: BenchConfig, nominal: Scenario):
+        from .toppra_baseline import LevelTrayPath
+
+        self.config = config
+        self.nominal = nominal
+        self._plans: dict = {}
+        self._rl_model = None
+        if "rl" in config.methods:
+            from .rl import load_model
+            self._rl_model = load_model(config.policy)
+        model = nominal.robot_model()
+        self.naive_T, self.naive_check = naive_duration(nominal, model, LevelTrayPath(model, nominal.wrist_path()),
+                                                        config)
+
+    def _cached(self, key: str, known: Scenario, build):
+        k = (key, json.dumps(known.to_dict(), sort_keys=True, default=str))
+        if k not in self._plans:
+            try:
+                self._plans[k] = build(known)
+            except WaiterError as exc:
+                self._plans[k] = exc
+        return self._plans[k]
+
+    def policy(self, method: str, known: Scenario, env: WaiterEnv):
+        """(policy, reset options), or a WaiterError if the method has no motion for ``known``."""
+        from .policies import PlannedTrajectoryPolicy
+        from .rl import RLPolicy
+
+        if method == "rl":
+            return RLPolicy(env, self._rl_model), None
+        build = {"planner": self._plan, "toppra": self._toppra, "naive": self._naive}[method]
+        traj = self._cached(method, known if method != "naive" else self.nominal, build)
+        if isinstance(traj, Exception):
+            return traj, None
+        policy = PlannedTrajectoryPolicy(traj, env.control_dt_s, scenario=known)
+        return policy, policy.reset_options()
+
+    @staticmethod
+    def _plan(known: Scenario) -> Trajectory:
+        from .ocp import OcpOptions, plan
+        return plan(known, known.robot_model(), OcpOptions(progress=False, level_check=False))
+
+    @staticmethod
+    def _toppra(known: Scenario) -> Trajectory:
+        from .toppra_baseline import plan_level_tray
+        model = known.robot_model()
+        base = plan_level_tray(known, model)
+        return level_tray_trajectory(known, model, base.path, base.t_e, base.sample,
+                                     {"method": "toppra", "t_e": base.t_e})
+
+    def _naive(self, known: Scenario) -> Trajectory:
+        from .toppra_baseline import LevelTrayPath
+        model = known.robot_model()
+        return level_tray_trajectory(known, model, LevelTrayPath(model, known.wrist_path()), self.naive_T,
+                                     smooth_cruise(self.naive_T), {"method": "naive", "t_e": self.naive_T})
+
+
+def make_bench_env(true: Scenario, ff_path: Path, max_steps: int) -> gym.Env:
+    """WaiterEnv (jerk) on the true scenario with the nominal feed-forward, energy metered."""
+    config = EnvConfig(feedforward="identified", identified_path=str(ff_path), cup_payload=False)
+    env = WaiterEnv(true, "jerk", config=config)
+    env.backend = EnergyMeter(env.backend)
+    return gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
+
+
+# --- the whole benchmark -------------------------------------------------------------------
+@dataclass
+class BenchReport:
+    episodes: list
+    rows: list  # one dict per method, over all episodes
+    family_rows: list  # one dict per (family, method)
+    markdown: str
+    files: dict
+    meta: dict
+
+
+def run_bench(config: BenchConfig, out: str | Path) -> BenchReport:
+    """Run every method on every scenario draw; write bench.csv, bench.md, bench.json, bench.png."""
+    config.check()
+    out = Path(out)
+    start = time.perf_counter()
+    nominal = load_scenario(config.scenario)
+    methods = Methods(config, nominal)
+    variants = draw_variants(config, nominal)
+    episodes = []
+    bar = tqdm(total=len(variants) * len(config.methods), desc="bench", unit="episode", disable=not config.progress)
+    for v in variants:
+        known, true = variant_scenarios(nominal, v, out / "variants")
+        ff = controller_model(known, out / "variants" / f"{v.family}_{v.index:03d}_controller.json")
+        env = make_bench_env(true, ff, config.max_steps)
+        try:
+            for method in config.methods:
+                bar.set_postfix(family=v.family, method=method, refresh=True)
+                policy, options = methods.policy(method, known, env.unwrapped)
+                seed = config.seed * 100_003 + v.index
+                if isinstance(policy, Exception):
+                    episodes.append(failed_episode(method, v, f"no motion: {policy}"))
+                else:
+                    episodes.append(run_episode(env, policy, method, v, seed, options))
+                    traj = getattr(policy, "trajectory", None)
+                    episodes[-1].planned_t_e_s = None if traj is None else traj.t_e
+                bar.update(1)
+        finally:
+            env.close()
+    bar.close()
+    rows = [aggregate([e for e in episodes if e.method == m], m, "all") for m in config.methods]
+    family_rows = [aggregate([e for e in episodes if e.method == m and e.family == f], m, f)
+                   for f in config.families for m in config.methods]
+    meta = {"config": asdict(config), "wall_s": time.perf_counter() - start, "naive_duration_s": methods.naive_T,
+            "naive_check": methods.naive_check}
+    md = markdown(rows, family_rows, config, meta)
+    files = write_report(out, episodes, rows, family_rows, md, meta, variants)
+    return BenchReport(episodes, rows, family_rows, md, files, meta)
+
+
+def aggregate(eps: list, method: str, family: str) -> dict:
+    """The table row of ``eps``: success rate, t_e mean/min over successes, worst slip and ratio, mean energy."""
+    ok = [e.t_e_s for e in eps if e.success]
+    finite = lambda xs: [x for x in xs if np.isfinite(x)]
+    slips, ratios, energies = (finite([getattr(e, a) for e in eps]) for a in ("max_slip_m", "max_ratio", "energy_nm2s"))
+    return {"method": method, "family": family, "episodes": len(eps),
+            "success_rate": len(ok) / len(eps) if eps else float("nan"),
+            "t_e_mean_s": float(np.mean(ok)) if ok else float("nan"),
+            "t_e_min_s": float(np.min(ok)) if ok else float("nan"),
+            "max_slip_mm": 1e3 * max(slips) if slips else float("nan"),
+            "max_constraint_ratio": max(ratios) if ratios else float("nan"),
+            "energy_mean_nm2s": float(np.mean(energies)) if energies else float("nan")}
+
+
+COLUMNS = (("method", "method", "{}"), ("episodes", "episodes", "{}"), ("success_rate", "success", "{:.0%}"),
+           ("t_e_mean_s", "mean t_e (s)", "{:.3f}"), ("t_e_min_s", "min t_e (s)", "{:.3f}"),
+           ("max_slip_mm", "max slip (mm)", "{:.2f}"), ("max_constraint_ratio", "max constraint ratio", "{:.3f}"),
+           ("energy_mean_nm2s", "energy ∫τ² (N²m²s)", "{:.3g}"))
+
+
+def _table(rows: list) -> str:
+    head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    body = ["| " + " | ".join("-" if isinstance(r[k], float) and not np.isfinite(r[k]) else f.format(r[k])
+                              for k, _, f in COLUMNS) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def markdown(rows, family_rows, config: BenchConfig, meta: dict) -> str:
+    fams = ", ".join(config.families)
+    parts = [f"## Benchmark: {config.episodes} episodes per method and family ({fams}), seed {config.seed}",
+             "", "All scenarios:", "", _table(rows)]
+    for f in config.families:
+        parts += ["", f"Family `{f}`:", "", _table([r for r in family_rows if r["family"] == f])]
+    parts += ["", f"t_e: time to rest at s = 1 (successful episodes only). Naive motion: {meta['naive_duration_s']:.2f} s "
+                  f"smooth cruise. Wall time {meta['wall_s']:.0f} s."]
+    return "\n".join(parts)
+
+
+def write_report(out: Path, episodes, rows, family_rows, md: str, meta: dict, variants) -> dict:
+    files = {"csv": out / "bench.csv", "family_csv": out / "bench_families.csv", "md": out / "bench.md",
+             "json": out / "bench.json", "png": out / "bench.png"}
+    for key, data in (("csv", rows), ("family_csv", family_rows)):
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=list(data[0]))
+        writer.writeheader()
+        writer.writerows(data)
+        with atomic_path(files[key]) as tmp:
+            tmp.write_text(buf.getvalue())
+    with atomic_path(files["md"]) as tmp:
+        tmp.write_text(md + "\n")
+    write_json(files["json"], {**meta, "rows": rows, "family_rows": family_rows,
+                               "episodes": [asdict(e) for e in episodes], "variants": [asdict(v) for v in variants]})
+    plot_bench(family_rows, files["png"])
+    return files
+
+
+def plot_bench(family_rows: list, path: Path) -> None:
+    """Bars per method and family: success rate, mean t_e, worst slip, mean energy (PNG, Agg)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(dict.fromkeys(r["method"] for r in family_rows))
+    families = list(dict.fromkeys(r["family"] for r in family_rows))
+    panels = (("success_rate", "success rate"), ("t_e_mean_s", "mean t_e (s)"),
+              ("max_slip_mm", "max cup slip (mm)"), ("energy_mean_nm2s", "mean ∫τ² dt (N²m²s)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
+    width = 0.8 / len(families)
+    x = np.arange(len(methods))
+    for ax, (key, label) in zip(axes, panels):
+        for i, fam in enumerate(families):
+            vals = [next(r[key] for r in family_rows if r["method"] == m and r["family"] == fam) for m in methods]
+            ax.bar(x + (i - (len(families) - 1) / 2) * width, np.nan_to_num(vals, nan=0.0), width, label=fam)
+        ax.set_xticks(x, methods)
+        ax.set_title(label)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
