@@ -92,13 +92,14 @@ def test_toppra_baseline_respects_its_limits(scenario, model):
 def test_infeasible_limits_fail_at_once_with_one_line(scenario):
     weak = scenario.replace(limits__tau_max_nm=[1126.0, 100.0, 849.0, 264.0, 615.0, 189.0])
     with pytest.raises(PlanningError, match="infeasible limits.*torque of joint 2") as err:
-        plan(weak, options=OcpOptions(progress=False))
+        plan(weak, options=OcpOptions(progress=False, compile=False))
     assert "\n" not in str(err.value)
 
 
 def test_ipopt_failure_names_status(scenario):
     with pytest.raises(PlanningError, match="status Maximum_Iterations_Exceeded"):
-        plan(scenario, options=OcpOptions(progress=False, max_iter=3, level_check=False))
+        plan(scenario, options=OcpOptions(progress=False, max_iter=3, level_check=False, n_intervals=40,
+                                          compile=False))
 
 
 def test_cli_bad_input_leaves_no_plan(tmp_path, capsys, scenario):
