@@ -18,7 +18,8 @@ from waiter_env.protocols import BackendState, StepBlock
 
 from . import cia402
 from .busload import BusLoadWarning
-from .runner import HilConfig, HilRig
+from .runner import NODE_IDS, HilConfig, HilRig
+from .units import object_dictionaries
 from .safety import check_setpoints
 
 
@@ -45,6 +46,7 @@ class HilBackend:
         self._limits = (np.asarray(model.q_min_rad), np.asarray(model.q_max_rad),
                         np.asarray(scenario.limits.qd_max_rad_s, float), np.asarray(scenario.limits.tau_max_nm, float))
         self._gains = gains
+        self._ods = object_dictionaries(NODE_IDS)
         self.rig: HilRig | None = None
         self.reset()
 
@@ -54,7 +56,8 @@ class HilBackend:
         self.plant.reset(seed=seed, q0=q0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", BusLoadWarning)
-            self.rig = HilRig(self.scenario, self.config, self.plant.q, gains=self._gains, plant=self.plant)
+            self.rig = HilRig(self.scenario, self.config, self.plant.q, gains=self._gains, plant=self.plant,
+                              ods=self._ods)
         self._phase = 0
         self._last_qd = None
         self._started = False

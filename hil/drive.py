@@ -137,10 +137,12 @@ class DriveEmulator:
         dt_s: the internal loop period, s (the plant step, 400 us).
         q0_rad: the axis position at power-up (where the brake holds it), rad.
         clock: returns the current time, s (for the event record).
+        od: the parsed EDS for this node id (``units.object_dictionaries``), or None to parse it.
     """
 
-    def __init__(self, node_id: int, network: canopen.Network, dt_s: float, q0_rad: float, clock=lambda: 0.0):
-        self.node = canopen.LocalNode(node_id, str(EDS_PATH))
+    def __init__(self, node_id: int, network: canopen.Network, dt_s: float, q0_rad: float, clock=lambda: 0.0,
+                 od=None):
+        self.node = canopen.LocalNode(node_id, od if od is not None else str(EDS_PATH))
         self.id = node_id
         self.network = network
         self.dt_s = float(dt_s)
@@ -587,12 +589,13 @@ class DriveStation:
     length) is counted (0x2030) on the drives it addresses; both are ignored.
     """
 
-    def __init__(self, link, node_ids, dt_s: float, q0_rad, clock):
+    def __init__(self, link, node_ids, dt_s: float, q0_rad, clock, ods=None):
         from .bus import SyncNetwork
 
         self.network = SyncNetwork(link, "drives")
         self.network.bus = link.attach("drives", self.on_frame)
-        self.drives = [DriveEmulator(n, self.network, dt_s, float(q), clock) for n, q in zip(node_ids, q0_rad)]
+        ods = ods or {}
+        self.drives = [DriveEmulator(n, self.network, dt_s, float(q), clock, ods.get(n)) for n, q in zip(node_ids, q0_rad)]
         self.by_id = {d.id: d for d in self.drives}
         self._routes: dict = {}
 

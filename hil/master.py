@@ -84,15 +84,17 @@ class Master:
         node_ids: the drives' node ids, in joint order.
         tau_max_nm, q_min_rad, q_max_rad: (n,) limits written to the drives (0x6076/0x6072, 0x607D).
         cycle_s: the bus cycle, s (0x1006, 0x60C2).
+        ods: parsed EDS per node id (``units.object_dictionaries``); default: parse the EDS.
     """
 
-    def __init__(self, link, node_ids, tau_max_nm, q_min_rad, q_max_rad, cycle_s: float):
+    def __init__(self, link, node_ids, tau_max_nm, q_min_rad, q_max_rad, cycle_s: float, ods=None):
         # BaseNode402 warns that 0x6060/0x6061 are not in a PDO: the mode is set once, by SDO, on
         # purpose (its PDO path waits for a TPDO with a wall-clock timeout, which lock-step lacks)
         logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
         self.link = link
         self.network = link.network("master")
-        self.nodes = [BaseNode402(n, str(EDS_PATH)) for n in node_ids]
+        ods = ods or {}
+        self.nodes = [BaseNode402(n, ods.get(n, str(EDS_PATH))) for n in node_ids]
         for node in self.nodes:
             self.network.add_node(node)
         self.tau_max_nm = np.asarray(tau_max_nm, float)

@@ -29,6 +29,7 @@ from .busload import bus_load, check_bus_load
 from .drive import DriveStation
 from .faults import FaultConfig, FrameFaults
 from .master import DriveSettings, Master, cyclic_frame_bytes
+from .units import object_dictionaries
 
 NODE_IDS = (1, 2, 3, 4, 5, 6)
 
@@ -93,10 +94,12 @@ class HilRig:
         plant_config: plant options.
         with_master: build the master (False for replaying a CAN log straight to the drives).
         plant: an existing plant to drive (not closed by ``close``) instead of a new one.
+        ods: parsed EDS per node id, shared between rigs (``units.object_dictionaries``).
     """
 
     def __init__(self, scenario, config: HilConfig, q0, gains: CascadedPDGains | None = None,
-                 plant_config: PlantConfig = PlantConfig(), with_master: bool = True, plant: Plant | None = None):
+                 plant_config: PlantConfig = PlantConfig(), with_master: bool = True, plant: Plant | None = None,
+                 ods: dict | None = None):
         self.scenario, self.config = scenario, config
         self._owns_plant = plant is None
         self.plant = Plant(scenario, plant_config, q0) if plant is None else plant
@@ -112,10 +115,12 @@ class HilRig:
         self.faults = FrameFaults(config.faults, self.now_s, cycle) if config.faults.frames else None
         self.link = Link(config.bus, self.now_s, self.faults)
         model = scenario.robot_model(friction=False)
-        self.station = DriveStation(self.link, NODE_IDS, self.dt_s, self.plant.q, self.now_s)
+        ods = ods if ods is not None else object_dictionaries(NODE_IDS)
+        self.station = DriveStation(self.link, NODE_IDS, self.dt_s, self.plant.q, self.now_s, ods)
         self.master = None
         if with_master:
-            self.master = Master(self.link, NODE_IDS, scenario.limits.tau_max_nm, model.q_min_rad, model.q_max_rad, cycle)
+            self.master = Master(self.link, NODE_IDS, scenario.limits.tau_max_nm, model.q_min_rad, model.q_max_rad,
+                                 cycle, ods)
         self.gains = gains if gains is not None else default_gains(model, self.plant.q0, self.dt_s)
         self.trace = Trace()
         self.jitter_s: list[float] = []

@@ -22,6 +22,14 @@ EMCY_DRIVE_HARDWARE = 0x5530    # "a drive that faults": injected internal hardw
 ERR_REG_GENERIC, ERR_REG_COMMUNICATION, ERR_REG_PROFILE = 0x01, 0x10, 0x20
 
 
+def object_dictionaries(node_ids) -> dict:
+    """The EDS parsed once per node id (node-relative COB-IDs resolved). Neither LocalNode nor
+    RemoteNode writes to its dictionary (values live in the node), so rigs may share these."""
+    import canopen
+
+    return {n: canopen.import_od(str(EDS_PATH), n) for n in node_ids}
+
+
 def to_increments(value: float, unit: float, lo: int = INT32_MIN, hi: int = INT32_MAX) -> int:
     """Round an SI value to the integer unit, clamped to the type's range."""
     return int(min(max(round(value / unit), lo), hi))
