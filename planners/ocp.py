@@ -182,6 +182,7 @@ class WaiterOcp:
                               "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
                               "warm_start_slack_bound_push": 1e-6})
             opts = {"ipopt": ipopt, "print_time": False, "iteration_callback": progress, "calc_lam_p": False,
+                    "show_eval_warnings": False,
                     **self.nlp.derivatives}
             self._solvers[key] = (ca.nlpsol(f"waiter_{key}", "ipopt", self.nlp.nlp, opts), progress)
         return self._solvers[key]
@@ -300,6 +301,9 @@ class WaiterOcp:
             progress.bar = bar
             try:
                 sol = solver(**args)
+            except RuntimeError as exc:  # an evaluation error inside CasADi: one line, not its traceback
+                lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+                raise PlanningError(f"IPOPT stopped with an error: {lines[-1] if lines else exc}") from None
             finally:
                 progress.bar = None
         wall = time.perf_counter() - t0
