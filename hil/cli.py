@@ -34,6 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's random choices")
     p.add_argument("--settle-s", type=float, default=0.1, help="hold the last setpoint this long after the plan, s")
     p.add_argument("--real-bus", action="store_true", help="allow enabling drives on a non-virtual interface")
+    p.add_argument("--feedforward", choices=("plan", "nominal", "identified", "none"), default="plan",
+                   help="torque offsets: the plan's tau_ff (default), or eq. (11) recomputed by the master "
+                        "from the nominal or identified model, or none")
+    p.add_argument("--model", type=Path, default=None, help="identified.json for --feedforward identified")
+    p.add_argument("--cup-payload", action="store_true", help="add the cups to the feed-forward model as a payload")
     p.set_defaults(func=cmd_replay)
 
     p = hsub.add_parser("replay-log", help="feed a recorded CAN log to the drives",
@@ -99,10 +104,23 @@ def cmd_replay(args) -> int:
     from .replay import replay_plan
 
     scenario = load_scenario(args.scenario)
-    plan = Trajectory.load(args.plan)
+    plan = _with_feedforward(Trajectory.load(args.plan), scenario, args)
     result = replay_plan(scenario, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan))
     _print_summary(result.summary)
     return 0 if result.summary.get("error") is None else 1
+
+
+def _with_feedforward(plan, scenario, args):
+    """The plan with its torque offsets recomputed from a model (eq. 11), unless "plan"."""
+    from dataclasses import replace
+
+    from waiter_env.control import FeedForward, feedforward_model
+
+    if args.feedforward == "plan":
+        return plan
+    model = feedforward_model(scenario.robot_model(), args.feedforward, args.model,
+                              cups=scenario.cups if args.cup_payload else None)
+    return replace(plan, tau_ff=FeedForward(model).torque(plan.q, plan.qd, plan.qdd))
 
 
 def cmd_replay_log(args) -> int:
