@@ -29,10 +29,15 @@ def hil_run(scenario, paper_plan, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def direct_run(scenario, paper_plan):
+    """The direct-plant run of ``waiter run`` (waiter_env.run.execute_plan on the sim backend) with
+    the plan's own feed-forward model (nominal, friction included): max tracking error, final slip."""
+    from waiter_env.control import FeedForward
+    from waiter_env.run import execute_plan
     plan = paper_plan[0]
     with SimBackend(scenario, q0=plan.q[0]) as sim:
-        block = sim.track(plan.q[:-1], plan.qd[:-1], plan.tau_ff[:-1])
-        return np.abs(plan.q[1:] - block.q).max(axis=0), sim.state().cup_slip_m
+        trace = execute_plan(plan, sim, FeedForward(scenario.robot_model()), settle_s=0.1, progress=False)
+    summary = trace.summary(scenario.limits.tau_max_nm)
+    return np.array(summary["max_tracking_error_rad"]), np.array(summary["final_cup_slip_m"])
 
 
 def test_paper_plan_through_hil_tracks_within_twice_the_direct_run(hil_run, direct_run):
