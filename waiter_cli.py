@@ -22,12 +22,16 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  waiter demo --quick\n  waiter plan --out logs/plan\n  waiter run logs/plan/plan.npz --out logs/run")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    demo = sub.add_parser("demo", help="the whole paper end to end on the default scenario",
-                          description="Run the paper's pipeline on the embedded default scenario.",
-                          epilog="example: waiter demo")
-    demo.add_argument("--seconds", type=float, default=2.0, help=argparse.SUPPRESS)
-    demo.add_argument("--out", default=None, help=argparse.SUPPRESS)
-    demo.add_argument("--gui", action="store_true", help=argparse.SUPPRESS)
+    demo = sub.add_parser(
+        "demo", help="the whole paper end to end: identify, plan, run, HIL replay, report",
+        description="Identify the dynamics, plan on the identified model, execute the plan in the plant, "
+                    "replay it through the CAN/CiA 402 harness, compare with TOPP-RA, and write "
+                    "logs/<timestamp>/ with report.md, the plots and an animated GIF.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  waiter demo            # the full run (several minutes)\n"
+               "  waiter demo --quick    # smaller settings, under 3 minutes")
+    demo.add_argument("--quick", action="store_true", help="smaller settings, a run of a few minutes")
+    demo.add_argument("--logs", default="logs", help="parent folder of the run folder (default logs)")
     demo.add_argument("--scenario", default=None, help="scenario TOML (default: the paper's)")
     demo.set_defaults(func=cmd_demo)
     for name in COMMAND_MODULES:
@@ -42,12 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_demo(args) -> int:
-    """Until identification, planning and HIL land: hold the tray still and report the drift."""
-    from waiter_env.cli import cmd_hold
-    from waiter_env.scenario import PAPER_SCENARIO
+    from waiter_demo import run_demo
 
-    args.scenario = args.scenario or str(PAPER_SCENARIO)
-    return cmd_hold(args)
+    _, code = run_demo(args.logs, quick=args.quick, scenario=args.scenario)
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:

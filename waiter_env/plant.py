@@ -4,6 +4,14 @@ One ``BulletClient`` per plant, never the default client. The only dynamics are 
 (inertias from the file, PyBullet's link and joint damping off) plus the scenario's joint
 friction, and the cups rest on the tray with isotropic Coulomb friction mu (eq. 17).
 
+A known limit at 400 us: a sticking cup on an accelerating tray creeps. Bullet holds the
+contact's relative *velocity* at zero, but within a step the free cup moves on a straight line
+while the tray point moves on an arc, and that offset of a dt^2 / 2 per step is never corrected:
+a creep of a dt / 2 (0.5 mm/s measured on a tray turning at 0.8 mu of centripetal load, which is
+that figure). Bullet's friction anchors remove it but add static friction (cups then slid at 24
+deg instead of atan(mu) = 18.8 deg), so they stay off: slip onset is exact, and the creep is
+reported as what it is.
+
 Joint friction: the viscous part is applied as a torque each step; the Coulomb part is applied
 by PyBullet's joint velocity motor with target 0 and a force bound equal to the Coulomb torque.
 That is Coulomb friction solved implicitly: it is exactly ``coulomb * sign(qd)`` while a joint

@@ -1,0 +1,204 @@
+"""`waiter demo`: the whole paper on the default scenario, into one run folder.
+
+identify -> plan on the identified model -> execute in the plant -> replay through the HIL
+harness -> compare with TOPP-RA (inside the plan) -> report.md, plots and an animated GIF.
+Each stage is the subcommand a user would run, with the same outputs. The run folder is built as
+``logs/<timestamp>.partial`` and renamed to ``logs/<timestamp>`` only when complete, so no run
+overwrites another and an interrupted one never looks whole.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from waiter_env.atomic import atomic_path
+from waiter_env.errors import WaiterError
+
+PAPER = {"t_e_s": 1.35, "tilt_deg": 75.0, "v_max_m_s": 6.2, "a_max_m_s2": 27.0}
+
+
+class StageError(WaiterError):
+    """A demo stage was given bad input (its own one-line message was printed above)."""
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Extra options per stage; ``QUICK`` trades accuracy for a run of a few minutes."""
+
+    identify: tuple[str, ...] = ()
+    plan: tuple[str, ...] = ()
+    gif_every_steps: int = 4  # env control steps (10 ms) between GIF frames
+    gif_size: tuple[int, int] = (400, 300)
+
+
+FULL = DemoSettings()
+QUICK = DemoSettings(identify=("--max-iter", "3", "--periods", "1", "--quiet"),
+                     plan=("--intervals", "120", "--no-level-check"),
+                     gif_every_steps=8, gif_size=(320, 240))
+
+
+def run_demo(logs_dir: str | Path = "logs", quick: bool = False, scenario: str | None = None) -> tuple[Path, int]:
+    """Run every stage into a new ``logs_dir/<timestamp>``; returns (folder, exit code)."""
+    settings = QUICK if quick else FULL
+    final = _new_run_dir(Path(logs_dir))
+    work = final.with_name(final.name + ".partial")
+    work.mkdir(parents=True)
+    try:
+        code = _stages(work, settings, scenario)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    work.rename(final)
+    return final, code
+
+
+def _stages(d: Path, s: DemoSettings, scenario: str | None) -> int:
+    scen = ["--scenario", scenario] if scenario else []
+    ident = d / "identification" / "identified.json"
+    plan = d / "plan" / "plan.npz"
+    stages = [
+        ("identify", ["identify", "--out", str(ident.parent), *scen, *s.identify]),
+        ("plan", ["plan", "--model", str(ident), "--out", str(plan.parent), *scen, *s.plan]),
+        ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen]),
+        ("hil", ["hil", "replay", str(plan), "--out", str(d / "hil"), *scen]),
+    ]
+    failed = []
+    bar = tqdm(stages, desc="waiter demo", unit="stage", position=0)
+    for name, argv in bar:
+        bar.set_postfix_str(name)
+        code = _call(argv)
+        if code == 2:
+            raise StageError(f"stage {name!r} stopped on bad input (see the message above)")
+        if code:
+            failed.append(name)
+    bar.set_postfix_str("gif")
+    make_gif(plan, ident, d / "waiter.gif", s)
+    figures = collect_figures(d)
+    with atomic_path(d / "report.md") as tmp:
+        tmp.write_text(report_markdown(figures, failed, s is QUICK))
+    print(f"report: {d.with_name(d.name.removesuffix('.partial')) / 'report.md'}")
+    return 1 if failed else 0
+
+
+def _call(argv: list[str]) -> int:
+    from waiter_cli import main
+    return main(argv)
+
+
+def _new_run_dir(logs: Path) -> Path:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    path, k = logs / stamp, 1
+    while path.exists() or path.with_name(path.name + ".partial").exists():
+        path, k = logs / f"{stamp}-{k}", k + 1
+    return path
+
+
+def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> None:
+    """Animated GIF of the robot carrying the cups: the plan played in WaiterEnv, rgb_array frames."""
+    import imageio.v3 as iio
+
+    from planners.policies import PlannedTrajectoryPolicy
+    from waiter_env.env import EnvConfig, WaiterEnv
+    from waiter_env.scenario import Scenario
+    from waiter_env.trajectory import Trajectory
+
+    plan = Trajectory.load(plan_path)
+    config = EnvConfig(render_size=s.gif_size, feedforward="identified", identified_path=str(identified))
+    scenario = Scenario.from_dict(plan.meta["scenario"], "plan sidecar") if "scenario" in plan.meta else None
+    env = WaiterEnv(scenario, render_mode="rgb_array", config=config)
+    policy = PlannedTrajectoryPolicy(plan, env.control_dt_s)
+    frames = []
+    try:
+        obs, _ = env.reset(seed=0)
+        frames.append(env.render())
+        steps = int(np.ceil(plan.t_e / env.control_dt_s)) + 20
+        for k in tqdm(range(steps), desc="GIF frames", unit="step", leave=False):
+            obs, _, terminated, truncated, _ = env.step(policy.act(obs))
+            if k % s.gif_every_steps == 0 or terminated or truncated:
+                frames.append(env.render())
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    with atomic_path(out) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=40 * s.gif_every_steps, loop=0)
+
+
+def collect_figures(d: Path) -> dict:
+    """The headline figures of a run folder, read from the stages' JSON files."""
+    load = lambda p: json.loads(p.read_text()) if p.is_file() else {}
+    ident, plan = load(d / "identification" / "identified.json"), load(d / "plan" / "plan.json")
+    run, hil = load(d / "run" / "run.json"), load(d / "hil" / "hil.json")
+    compare = load(d / "run" / "compare.json")
+    level = plan.get("level_tray", {})
+    return {
+        "t_e_s": plan.get("t_e"), "tilt_deg": plan.get("tilt_max_deg"),
+        "v_max_m_s": plan.get("cup_v_max_m_s"), "a_max_m_s2": plan.get("cup_a_max_m_s2"),
+        "active_fraction": plan.get("active_fraction"), "solver": plan.get("solver", {}),
+        "constraint_ratio": plan.get("constraint_ratio", {}),
+        "toppra_t_e_s": level.get("toppra_t_e"), "level_ocp_t_e_s": level.get("ocp_t_e"),
+        "ident_rel_rms": ident.get("verification", {}).get("rel_rms_error"),
+        "ident_rel_rms_nominal": ident.get("verification", {}).get("rel_rms_error_nominal"),
+        "n_base": ident.get("n_base"),
+        "sim_slip_m": _max(run.get("max_cup_slip_m")), "sim_track_rad": _max(run.get("max_tracking_error_rad")),
+        "hil_slip_m": _max(hil.get("max_cup_slip_m")), "hil_track_rad": _max(hil.get("max_tracking_error_rad")),
+        "hil_faults": len(hil.get("drive_faults", [])) if hil else None,
+        "bus_load": hil.get("bus", {}).get("load", {}),
+        "compare": compare,
+    }
+
+
+def _max(values):
+    return None if not values else float(np.max(values))
+
+
+def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
+    """report.md: the headline table of paper against ours, then the details and the plots."""
+    fmt = lambda v, spec: "n/a" if v is None else format(v, spec)
+    ident_max = _max(f["ident_rel_rms"])
+    rows = [
+        ("t_e (s)", PAPER["t_e_s"], fmt(f["t_e_s"], ".3f")),
+        ("largest tilt of the tray normal (deg)", PAPER["tilt_deg"], fmt(f["tilt_deg"], ".1f")),
+        ("cups' v_max (m/s)", PAPER["v_max_m_s"], fmt(f["v_max_m_s"], ".2f")),
+        ("cups' a_max (m/s^2)", PAPER["a_max_m_s2"], fmt(f["a_max_m_s2"], ".1f")),
+        ("identification: worst RMS torque error / Q_max", "\"excellent matching\" (Fig. 2)",
+         fmt(None if ident_max is None else 100 * ident_max, ".2f") + " %"),
+        ("cup slip in simulation (mm)", "none (experiment)", fmt(None if f["sim_slip_m"] is None else 1e3 * f["sim_slip_m"], ".3f")),
+        ("cup slip through HIL (mm)", "none (experiment)", fmt(None if f["hil_slip_m"] is None else 1e3 * f["hil_slip_m"], ".3f")),
+    ]
+    lines = ["# waiter demo report", ""]
+    if quick:
+        lines += ["*Quick run (`waiter demo --quick`): fewer SLSQP iterations, one measured period, "
+                  "120 shooting intervals. The full run is `waiter demo`.*", ""]
+    if failed:
+        lines += [f"**Stages whose checks failed: {', '.join(failed)}** (their outputs are kept).", ""]
+    lines += ["| | paper | ours |", "|---|---|---|"]
+    lines += [f"| {name} | {paper} | {ours} |" for name, paper, ours in rows]
+    lines += ["", "## Time gained by tilting", "",
+              f"- TOPP-RA with the tray held level: t_e = {fmt(f['toppra_t_e_s'], '.3f')} s"
+              + (f"; our OCP with the tilt held level: {fmt(f['level_ocp_t_e_s'], '.3f')} s" if f["level_ocp_t_e_s"] else ""),
+              f"- time-optimal with tilt: t_e = {fmt(f['t_e_s'], '.3f')} s",
+              f"- a torque, velocity or non-slip constraint within 5 % of its limit for "
+              f"{fmt(None if f['active_fraction'] is None else 100 * f['active_fraction'], '.0f')} % of the motion",
+              f"- solver: {f['solver'].get('name', 'n/a')}, {f['solver'].get('status', 'n/a')}, "
+              f"{f['solver'].get('iterations', 'n/a')} iterations",
+              "", "Constraint ratios on the dense 400 us grid (against the 90 % planning limits):", ""]
+    lines += [f"- {k}: {v:.4f}" for k, v in f["constraint_ratio"].items() if isinstance(v, (int, float))]
+    lines += ["", "## Execution", "", "| feed-forward | max tracking error (rad) | max cup slip (mm) | saturated steps |",
+              "|---|---|---|---|"]
+    for kind, v in f["compare"].items():
+        lines.append(f"| {kind} | {_max(v['max_tracking_error_rad']):.2e} | {1e3 * _max(v['max_cup_slip_m']):.3f} | "
+                     f"{v['saturated_steps']} |")
+    lines += ["", f"HIL (lock-step, CiA 402 drives on a virtual CAN bus): max tracking error "
+              f"{fmt(f['hil_track_rad'], '.2e')} rad, drive faults: {f['hil_faults']}.", "",
+              "## Plots", "", "![robot carrying the cups](waiter.gif)", ""]
+    lines += [f"![{p}]({p})" for p in ("identification/identification.png", "plan/plan_velocities.png",
+                                         "plan/plan_torques.png", "plan/plan_cups.png", "plan/plan_path_wrist.png",
+                                         "run/run_torques.png", "run/run_tracking_error.png")]
+    return "\n".join(lines) + "\n"
