@@ -84,7 +84,7 @@ class FlatCopyVirtualBus(VirtualBus):
             bus_queue.put(can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
                                       is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                                       is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
-                                      data=msg.data, is_fd=msg.is_fd, is_rx=bus_queue is not self.queue,
+                                      data=bytes(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not self.queue,
                                       bitrate_switch=msg.bitrate_switch,
                                       error_state_indicator=msg.error_state_indicator),
                           block=True, timeout=timeout)
@@ -204,14 +204,18 @@ class Link:
 
     def transmit(self, side: str, msg: can.Message) -> None:
         """Put a frame from ``side`` on the wire (unless that side is bus-off), then dispatch."""
-        self.stats.sent[side] = self.stats.sent.get(side, 0) + 1
+        sent = self.stats.sent
+        sent[side] = sent.get(side, 0) + 1
         if side in self.bus_off:
             self.stats.lost_bus_off += 1
             return
-        frames = [msg] if self.faults is None else self.faults.on_wire(side, msg)
-        for frame in frames:
-            self._put(side, frame)
-        self.pump()
+        if self.faults is None:
+            self._put(side, msg)
+        else:
+            for frame in self.faults.on_wire(side, msg):
+                self._put(side, frame)
+        if not self._pumping:
+            self.pump()
 
     def tick(self) -> None:
         """Send the periodic frames (heartbeats) that are due at the clock's time."""
@@ -250,9 +254,10 @@ class Link:
                     handler(msg)
             return
         self.buses[side].send(msg)
-        for other in self._pending:
+        pending = self._pending
+        for other in pending:
             if other != side:
-                self._pending[other] += 1
+                pending[other] += 1
 
     def pump(self) -> None:
         """Dispatch every pending frame on every bus, in order, until all are empty."""

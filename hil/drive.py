@@ -646,7 +646,7 @@ class DriveStation:
 
     def step(self, q, qd) -> np.ndarray:
         """One 400 us loop of every drive: torques (n,) N m."""
-        return np.array([d.step(float(a), float(b)) for d, a, b in zip(self.drives, q, qd)])
+        return np.array([d.step(a, b) for d, a, b in zip(self.drives, q.tolist(), qd.tolist())])
 
     def events(self) -> list[DriveEvent]:
         return sorted((e for d in self.drives for e in d.events), key=lambda e: (e.t_s, e.node_id))
