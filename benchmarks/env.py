@@ -1,8 +1,9 @@
 """WaiterEnv speed: env steps per second in both action modes, and the env's overhead.
 
-``overhead`` = the env's wall time / bare ``Plant.step`` for the same simulated time (the same
-number of 400 us plant steps, a constant torque each, no control, no readouts). Also reported:
-``overhead_vs_raw_pybullet`` against bare ``stepSimulation`` calls (as benchmarks/plant.py).
+``overhead`` = the env's wall time per step (jerk mode) / bare ``Plant.step`` for the same
+simulated time (25 plant steps of 400 us, a constant torque, no control, no readouts), the median
+over chunks measured alternately so that load from other processes hits both alike. Also given:
+the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py).
 Prints one JSON object as its last line. Target (issue 5): overhead <= 1.25.
 """
 from __future__ import annotations
@@ -15,10 +16,11 @@ import pybullet as pb
 from tqdm import tqdm
 
 from waiter_env.env import EnvConfig, WaiterEnv
+from waiter_env.plant import Plant
 from waiter_env.scenario import load_scenario
 
 ENV_STEPS = 200
-REPEATS = 5
+REPEATS = 3
 
 
 def forward_and_back(n: int) -> np.ndarray:
@@ -29,62 +31,62 @@ def forward_and_back(n: int) -> np.ndarray:
     return a
 
 
-def env_wall(env: WaiterEnv, actions: np.ndarray) -> float:
+def interleaved(env: WaiterEnv, bare: Plant, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wall times per env step, and of as many bare ``Plant.step`` calls (and raw PyBullet steps)
+    right after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio."""
     env.reset(seed=0)
-    start = time.perf_counter()
+    hold = env.model.gravity_torque(bare.q)
+    cid, forces = bare.client._client, hold.tolist()
+    t_env, t_bare, t_raw = [], [], []
     for a in actions:
+        start = time.perf_counter()
         *_, term, _, _ = env.step(a)
+        t_env.append(time.perf_counter() - start)
         if term:
             env.reset()
-    return time.perf_counter() - start
-
-
-def plant_wall(env: WaiterEnv, steps: int) -> tuple[float, float]:
-    """Bare stepping of the env's own plant: Plant.step, and the raw PyBullet calls."""
-    plant = env.backend.plant
-    plant.reset()
-    hold = env.model.gravity_torque(plant.q)
-    start = time.perf_counter()
-    for _ in range(steps):
-        plant.step(hold)
-    bare = time.perf_counter() - start
-    plant.reset()
-    cid, forces = plant.client._client, hold.tolist()
-    start = time.perf_counter()
-    for _ in range(steps):
-        pb.setJointMotorControlArray(plant.robot_id, plant.joints, pb.TORQUE_CONTROL, forces=forces,
-                                     physicsClientId=cid)
-        pb.stepSimulation(physicsClientId=cid)
-    return bare, time.perf_counter() - start
+        if bare.steps > 1000:  # the arm sags under a constant torque: start again at rest
+            bare.reset()
+        start = time.perf_counter()
+        for _ in range(env.n_inner):
+            bare.step(hold)
+        t_bare.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for _ in range(env.n_inner):
+            pb.setJointMotorControlArray(bare.robot_id, bare.joints, pb.TORQUE_CONTROL, forces=forces,
+                                         physicsClientId=cid)
+            pb.stepSimulation(physicsClientId=cid)
+        t_raw.append(time.perf_counter() - start)
+        bare.steps += env.n_inner
+    return np.array(t_env), np.array(t_bare), np.array(t_raw)
 
 
 def main() -> None:
     scenario = load_scenario()
     jerk = WaiterEnv(scenario, "jerk")
     torque = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset="gravity"))
-    jerk_actions = forward_and_back(ENV_STEPS)
-    torque_actions = np.zeros((ENV_STEPS, 6), np.float32)
-    plant_steps = ENV_STEPS * jerk.n_inner
-    best = {"jerk": np.inf, "torque": np.inf, "bare": np.inf, "raw": np.inf}
+    bare = Plant(scenario)
+    runs = {"jerk": (jerk, forward_and_back(ENV_STEPS)), "torque": (torque, np.zeros((ENV_STEPS, 6), np.float32))}
+    times = {mode: [] for mode in runs}
     try:
         for _ in tqdm(range(REPEATS), desc="env benchmark"):
-            best["jerk"] = min(best["jerk"], env_wall(jerk, jerk_actions))
-            best["torque"] = min(best["torque"], env_wall(torque, torque_actions))
-            bare, raw = plant_wall(jerk, plant_steps)
-            best["bare"], best["raw"] = min(best["bare"], bare), min(best["raw"], raw)
+            for mode, (env, actions) in runs.items():
+                bare.reset()
+                times[mode].append(interleaved(env, bare, actions))
     finally:
         jerk.close()
         torque.close()
-    sim_s = plant_steps * scenario.plant.dt_s
-    result = {"jerk_steps_per_s": round(ENV_STEPS / best["jerk"], 1),
-              "torque_steps_per_s": round(ENV_STEPS / best["torque"], 1),
-              "overhead": round(best["jerk"] / best["bare"], 3),
-              "overhead_torque_mode": round(best["torque"] / best["bare"], 3),
-              "overhead_vs_raw_pybullet": round(best["jerk"] / best["raw"], 3),
-              "jerk_rtf": round(sim_s / best["jerk"], 2), "bare_plant_rtf": round(sim_s / best["bare"], 2),
-              "env_steps": ENV_STEPS, "plant_steps_per_env_step": jerk.n_inner}
+        bare.close()
+    result = {}
+    for mode, chunks in times.items():
+        t_env, t_bare, t_raw = (np.concatenate(a) for a in zip(*chunks))
+        result[f"{mode}_steps_per_s"] = round(1.0 / np.median(t_env), 1)
+        result[f"overhead_{mode}"] = round(float(np.median(t_env / t_bare)), 3)
+        result[f"overhead_{mode}_vs_raw_pybullet"] = round(float(np.median(t_env / t_raw)), 3)
+    result["overhead"] = result["overhead_jerk"]
+    result["bare_plant_step_us"] = round(float(np.median(t_bare)) / jerk.n_inner * 1e6, 1)
+    result.update(env_steps=ENV_STEPS * REPEATS, plant_steps_per_env_step=jerk.n_inner)
     print(f"jerk mode {result['jerk_steps_per_s']} steps/s, torque mode {result['torque_steps_per_s']} "
-          f"steps/s; overhead {result['overhead']} x bare Plant.step")
+          f"steps/s; overhead {result['overhead']} x bare Plant.step (median over interleaved chunks)")
     print(json.dumps(result))
 
 

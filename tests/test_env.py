@@ -55,6 +55,7 @@ def test_observation_layout_at_the_start(scenario):
         obs, *_ = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
         assert abs(obs[sl["time"]][0] - 0.01) < 1e-9
         assert np.isclose(obs[sl["path"]][2], 1000.0 * 0.01)  # s_ddot = jerk * dt
+        assert np.isclose(obs[sl["path"]][0], 1000.0 * 0.01**3 / 6, rtol=1e-12)  # exact chain, eq. (22)
     finally:
         env.close()
 

@@ -133,7 +133,7 @@ class WaiterEnv(gym.Env):
         self.feedforward = FeedForward(feedforward_model(self.model, self.config.feedforward,
                                                          self.config.identified_path, cups=cups))
         self._inner_t = np.arange(self.n_inner) * self.dt_s
-        self._chain_x, self._chain_u = chain_matrices(self._inner_t)
+        self._chain_x, self._chain_u = chain_matrices(np.append(self._inner_t, self.control_dt_s))
         self._set_limits()
         self._set_spaces()
         self._projector = PathProjector(self.path) if action_mode == "torque" else None
@@ -224,8 +224,8 @@ class WaiterEnv(gym.Env):
     # --- the two action modes ---------------------------------------------------------------
     def _step_jerk(self, a: np.ndarray):
         u = a * self.jerk_max
-        xs = self._chain_x @ self._x + self._chain_u @ u  # propagate() at the inner times, exact
-        x_new = propagate(self._x, u, self.control_dt_s)
+        xs = self._chain_x @ self._x + self._chain_u @ u  # propagate() at the inner times and at dt
+        xs, x_new = xs[:-1], xs[-1]
         ratios = self._empty_ratios()
         ratios["jerk"] = np.abs(a)
         ratios["acc"] = np.abs(x_new[8:]) / self.acc_max
