@@ -66,7 +66,8 @@ def _stages(d: Path, s: DemoSettings, scenario: str | None) -> int:
         ("identify", ["identify", "--out", str(ident.parent), *scen, *s.identify]),
         ("plan", ["plan", "--model", str(ident), "--out", str(plan.parent), *scen, *s.plan]),
         ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen]),
-        ("hil", ["hil", "replay", str(plan), "--out", str(d / "hil"), *scen]),
+        ("hil", ["hil", "replay", str(plan), "--feedforward", "identified", "--model", str(ident),
+                 "--cup-payload", "--out", str(d / "hil"), *scen]),
     ]
     failed = []
     bar = tqdm(stages, desc="waiter demo", unit="stage", position=0)
@@ -115,7 +116,7 @@ def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> N
     policy = PlannedTrajectoryPolicy(plan, env.control_dt_s)
     frames = []
     try:
-        obs, _ = env.reset(seed=0)
+        obs, _ = env.reset(seed=0, options=policy.reset_options())
         frames.append(env.render())
         steps = int(np.ceil(plan.t_e / env.control_dt_s)) + 20
         for k in tqdm(range(steps), desc="GIF frames", unit="step", leave=False):

@@ -274,7 +274,7 @@ class Plant:
     def render(self, width: int = 480, height: int = 360) -> np.ndarray:
         """An RGB image (height, width, 3) uint8 from TinyRenderer (works headless)."""
         c = self.client
-        view = c.computeViewMatrixFromYawPitchRoll([0.7, 0.0, 0.3], 3.4, 35.0, -30.0, 0.0, 2)
+        view = c.computeViewMatrixFromYawPitchRoll([0.8, 0.0, 0.25], 3.0, 50.0, -32.0, 0.0, 2)
         proj = c.computeProjectionMatrixFOV(50.0, width / height, 0.05, 20.0)
         img = c.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER)
         return np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))[:, :, :3].copy()
