@@ -152,6 +152,20 @@ def test_torque_mode_zero_action_lets_the_arm_fall_and_gravity_offset_holds_it(s
     assert results["none"] > 0.05 and results["gravity"] < 0.01
 
 
+def test_path_projection_recovers_s_and_the_distance(scenario, rng):
+    from waiter_env.env_path import PathProjector
+
+    path = scenario.wrist_path()
+    proj = PathProjector(path)
+    for s in np.sort(rng.uniform(0.0, 1.0, 20)):  # a sweep along the path, as in an episode
+        t = path.tangent(s)
+        normal = np.cross(t, [0.0, 0.0, 1.0])
+        normal /= np.linalg.norm(normal)
+        s_found, dist = proj.project(path.position(s) + 0.03 * normal)
+        assert abs(s_found - s) < 1e-5 and abs(dist - 0.03) < 1e-4
+        assert abs(proj.rate(s_found, 0.7 * t) - 0.7) < 1e-2
+
+
 def test_bad_arguments_are_clear_errors(scenario):
     with pytest.raises(EnvError, match="unknown action_mode 'velocity'"):
         WaiterEnv(scenario, "velocity")

@@ -189,6 +189,7 @@ class WaiterEnv(gym.Env):
         self._state = st
         self._p_meas = None
         if self.action_mode == "torque":
+            self._projector.reset()
             self._p_meas = self._measured_p(st.q, st.qd, np.zeros(6))
         self._last_wall = None
         return self._obs(st), self._info(st, self._empty_ratios(), {}, False, None)
