@@ -13,6 +13,7 @@ import waiter_env
 from waiter_env.env import EnvConfig, EnvError, WaiterEnv
 from waiter_env.errors import BackendError
 from waiter_env.plant import MeasurementNoise
+from waiter_env.protocols import Policy
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_run import paper_plan  # noqa: E402  (the plan, solved once per session)
@@ -196,6 +197,7 @@ def test_planned_trajectory_policy_succeeds_at_the_plans_t_e(scenario):
     env = gym.make(waiter_env.ENV_ID)
     try:
         policy = PlannedTrajectoryPolicy(plan, env.unwrapped.control_dt_s)
+        assert isinstance(policy, Policy)
         obs, _ = env.reset(seed=0, options=policy.reset_options())
         total, terms = 0.0, {}
         for _ in range(400):
