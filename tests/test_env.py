@@ -14,6 +14,7 @@ from waiter_env.env import EnvConfig, EnvError, WaiterEnv
 from waiter_env.errors import BackendError
 from waiter_env.plant import MeasurementNoise
 from waiter_env.protocols import Policy
+from waiter_env.trajectory import propagate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_run import paper_plan  # noqa: E402  (the plan, solved once per session)
@@ -165,6 +166,43 @@ def test_path_projection_recovers_s_and_the_distance(scenario, rng):
         s_found, dist = proj.project(path.position(s) + 0.03 * normal)
         assert abs(s_found - s) < 1e-5 and abs(dist - 0.03) < 1e-4
         assert abs(proj.rate(s_found, 0.7 * t) - 0.7) < 1e-2
+
+
+@pytest.mark.parametrize("n_points", [5, 9])
+def test_path_pieces_equal_the_spline(scenario, rng, n_points):
+    from waiter_env.env_reference import PathPieces
+    from waiter_env.path import WristPath
+
+    path = scenario.wrist_path() if n_points == 5 else WristPath(rng.normal(size=(n_points, 3)), 4)
+    pieces = PathPieces(path)
+    for s in np.linspace(0.0, 1.0, 97):
+        for a, b in zip(pieces.kinematics(s, 0.7, -3.0), path.kinematics(s, 0.7, -3.0)):
+            assert np.allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_step_reference_equals_the_ik_at_every_sample(scenario, model):
+    """The Hermite reference of env_reference against joint_trajectory at all 25 inner samples,
+    over every control step of the paper's plan (its fastest, most curved motion)."""
+    from waiter_env.env import chain_matrices
+    from waiter_env.env_reference import BlockReference
+    from waiter_env.trajectory import joint_trajectory, sample_chain
+
+    plan = paper_plan()
+    path, dt, h = scenario.wrist_path(), scenario.plant.dt_s, 0.01
+    inner = np.arange(25) * dt
+    ref = BlockReference(model, path, inner, h)
+    phi, gamma = chain_matrices(inner)
+    worst = np.zeros(3)
+    for t0 in np.arange(0.0, plan.t_e - h, h):
+        x0 = sample_chain(plan.t_nodes, plan.x_nodes, plan.u, np.array([t0]))[0]
+        k = np.searchsorted(plan.t_nodes, t0, side="right") - 1
+        u = plan.u[k]  # one constant jerk over the step, as in the env
+        xs = phi @ x0 + gamma @ u
+        x_end = propagate(x0, u, h)
+        fast = ref.joints(xs, x_end)
+        exact = joint_trajectory(model, path, xs)
+        worst = np.maximum(worst, [np.abs(a - b).max() for a, b in zip(fast, exact)])
+    assert worst[0] < 1e-10 and worst[1] < 1e-7 and worst[2] < 1e-4, worst
 
 
 def test_bad_arguments_are_clear_errors(scenario):

@@ -4,7 +4,7 @@ Action modes (constructor argument ``action_mode``):
   "jerk" (default): a in [-1, 1]^4 is the normalized jerk of p = (s, q4, q5, q6), the planner's
       own input (eq. 20): u = a * (s_ddd_max, wrist_jerk_max x 3) of the scenario, held for
       ``control_dt_s``. The env integrates the chain exactly (eq. 22), gets q, qd, qdd from the
-      IK (eq. 13), and the backend tracks them with feed-forward (eq. 11) plus cascaded PD at
+      IK (eq. 13; ``env_reference``), and the backend tracks them with feed-forward (eq. 11) plus cascaded PD at
       400 us.
   "torque": a in [-1, 1]^6 is the normalized motor torque, tau = a * tau_max (plus the gravity
       torque at the step's start if ``EnvConfig.torque_offset == "gravity"``), held for
@@ -42,13 +42,14 @@ import numpy as np
 from .backend import display_available
 from .control import CascadedPDGains, FeedForward, feedforward_model
 from .env_path import PathProjector
+from .env_reference import BlockReference
 from .env_reward import (RewardConfig, StepOutcome, TerminationConfig, failure_reason, is_success,
                          reward)
 from .errors import UnreachableError, WaiterError
 from .plant import default_start
 from .protocols import make_backend
 from .scenario import Scenario, load_scenario
-from .trajectory import joint_trajectory, propagate
+from .trajectory import propagate
 from .wrist_ik import wrist_position
 
 ACTION_MODES = ("jerk", "torque")
@@ -134,6 +135,7 @@ class WaiterEnv(gym.Env):
                                                          self.config.identified_path, cups=cups))
         self._inner_t = np.arange(self.n_inner) * self.dt_s
         self._chain_x, self._chain_u = chain_matrices(np.append(self._inner_t, self.control_dt_s))
+        self._reference = BlockReference(self.model, self.path, self._inner_t, self.control_dt_s)
         self._set_limits()
         self._set_spaces()
         self._projector = PathProjector(self.path) if action_mode == "torque" else None
@@ -236,7 +238,7 @@ class WaiterEnv(gym.Env):
             self._x = x_new  # the path ends there: nothing to track
             return ratios, f"s = {s_end:.4f} left the path"
         try:
-            q, qd, qdd = joint_trajectory(self.model, self.path, _at_path_ends(xs))
+            q, qd, qdd = self._reference.joints(xs, x_new)
         except UnreachableError as exc:
             return ratios, f"the path point is out of reach: {exc}"
         self._x = x_new
@@ -323,18 +325,6 @@ class WaiterEnv(gym.Env):
         if getattr(self, "backend", None) is not None:
             self.backend.close()
             self.backend = None
-
-
-def _at_path_ends(xs: np.ndarray) -> np.ndarray:
-    """Chain states with s beyond [0, 1] (within the margin) pinned to the path's end at rest, so
-    that the reference the arm tracks stays consistent (the path is not defined beyond)."""
-    out = xs.copy()
-    beyond = (out[:, 0] < 0.0) | (out[:, 0] > 1.0)
-    if beyond.any():
-        out[beyond, 0] = np.clip(out[beyond, 0], 0.0, 1.0)
-        out[beyond, 4] = 0.0
-        out[beyond, 8] = 0.0
-    return out
 
 
 def chain_matrices(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
