@@ -26,6 +26,7 @@ from tqdm import tqdm
 import waiter_env
 from waiter_env.atomic import atomic_path, write_json
 from waiter_env.env import EnvConfig, WaiterEnv
+from waiter_env.env_reward import RewardConfig
 from waiter_env.errors import WaiterError
 from waiter_env.scenario import PAPER_SCENARIO, load_scenario
 
@@ -54,6 +55,10 @@ class TrainConfig:
         n_epochs: PPO epochs per rollout.
         gamma: discount factor.
         log_std_init: PPO's initial log standard deviation of the Gaussian action.
+        failure_penalty: the training env's penalty for a failure (EnvConfig.reward). WaiterEnv's
+            default, 10, is less than what a clumsy attempt costs in slip and limit penalties, so
+            an agent learns to leave the path backwards at once; 100 makes failing the worst
+            choice. Evaluation (``evaluate``, ``waiter bench``) uses the env's default reward.
         checkpoint_every: environment steps between checkpoints (0: none).
         progress: show a tqdm bar.
         torch_threads: torch threads in the learner process (1 leaves the cores to the workers).
@@ -70,7 +75,8 @@ class TrainConfig:
     batch_size: int = 256
     n_epochs: int = 10
     gamma: float = 0.99
-    log_std_init: float = -1.0
+    log_std_init: float = -2.0
+    failure_penalty: float = 100.0
     checkpoint_every: int = 25_000
     progress: bool = True
     torch_threads: int = 1
@@ -85,6 +91,8 @@ class TrainConfig:
             raise TrainingError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if not 0.0 < self.gamma <= 1.0:
             raise TrainingError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not self.failure_penalty >= 0:
+            raise TrainingError(f"failure_penalty must be >= 0, got {self.failure_penalty}")
         if not self.learning_rate > 0:
             raise TrainingError(f"learning_rate must be > 0, got {self.learning_rate}")
 
@@ -133,22 +141,27 @@ class ScaledObservation(gym.ObservationWrapper):
         return (np.asarray(observation, float) / self.scale).astype(np.float32)
 
 
+def training_env_config(failure_penalty: float) -> EnvConfig:
+    """EnvConfig of the training envs: the default reward with another failure penalty."""
+    return EnvConfig(reward=RewardConfig(failure_penalty=failure_penalty))
+
+
 def make_env(scenario: str = str(PAPER_SCENARIO), config: EnvConfig | None = None) -> gym.Env:
     """WaiterEnv in jerk mode with the 400-step time limit and scaled observations."""
     env = gym.make(waiter_env.ENV_ID, scenario=scenario, action_mode="jerk", config=config)
     return ScaledObservation(env)
 
 
-def _worker_env(scenario: str) -> gym.Env:
+def _worker_env(scenario: str, failure_penalty: float) -> gym.Env:
     from stable_baselines3.common.monitor import Monitor
-    return Monitor(make_env(scenario))
+    return Monitor(make_env(scenario, training_env_config(failure_penalty)))
 
 
-def vector_env(scenario: str, n_envs: int, seed: int):
-    """``n_envs`` WaiterEnvs in SubprocVecEnv workers (forkserver), seeded seed, seed + 1, ..."""
+def vector_env(scenario: str, n_envs: int, seed: int, failure_penalty: float = 100.0):
+    """``n_envs`` training WaiterEnvs in SubprocVecEnv workers (forkserver), seeded seed, seed + 1, ..."""
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    fns = [functools.partial(_worker_env, scenario) for _ in range(n_envs)]
+    fns = [functools.partial(_worker_env, scenario, failure_penalty) for _ in range(n_envs)]
     venv = SubprocVecEnv(fns, start_method="forkserver")
     venv.seed(seed)
     venv.action_space.seed(seed)
@@ -223,7 +236,7 @@ def train(config: TrainConfig, out: str | Path | None = None) -> TrainResult:
     config.check()
     load_scenario(config.scenario)  # a bad scenario fails here with one line, not in a worker
     out = None if out is None else Path(out)
-    venv = vector_env(config.scenario, config.n_envs, config.seed)
+    venv = vector_env(config.scenario, config.n_envs, config.seed, config.failure_penalty)
     curve: list = []
     try:
         model = build_model(config, venv)

@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--envs", type=int, default=2, help="SubprocVecEnv workers (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy and the envs (default 0)")
     p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+    p.add_argument("--failure-penalty", type=float, default=100.0,
+                   help="the training env's failure penalty (default 100; WaiterEnv's own is 10)")
     p.add_argument("--checkpoint-every", type=int, default=25_000, help="steps between checkpoints (0: none)")
     p.add_argument("--out", type=Path, default=Path("logs/train"), help="output folder (default logs/train)")
     p.set_defaults(func=cmd_train)
@@ -46,7 +48,8 @@ def cmd_train(args) -> int:
     from .rl import TrainConfig, train
 
     config = TrainConfig(algo=args.algo, total_steps=args.steps, n_envs=args.envs, seed=args.seed,
-                         scenario=str(args.scenario), checkpoint_every=args.checkpoint_every)
+                         scenario=str(args.scenario), checkpoint_every=args.checkpoint_every,
+                         failure_penalty=args.failure_penalty)
     result = train(config, args.out)
     tail = result.episode_returns[-20:]
     mean = f"{tail.mean():.2f}" if len(tail) else "n/a"

@@ -1,0 +1,106 @@
+"""The planner-vs-RL benchmark: a tiny run on the paper's scenario, the randomized variants, the
+naive motion, bad input."""
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from planners.bench import (METHODS, BenchConfig, BenchError, Variant, draw_variants, level_tray_trajectory,
+                            run_bench, smooth_cruise, variant_scenarios)
+from planners.toppra_baseline import LevelTrayPath
+
+
+@pytest.fixture(scope="module")
+def tiny_bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    return run_bench(BenchConfig(episodes=1, families=("paper",), progress=False), out), out
+
+
+def test_tiny_bench_has_all_four_rows_and_the_planner_succeeds(tiny_bench):
+    report, out = tiny_bench
+    with open(out / "bench.csv") as fh:
+        rows = {r["method"]: r for r in csv.DictReader(fh)}
+    assert list(rows) == list(METHODS)
+    assert float(rows["planner"]["success_rate"]) == 1.0
+    md = (out / "bench.md").read_text()
+    assert all(f"| {m} |" in md for m in METHODS)
+    assert (out / "bench.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_time_optimal_beats_level_tray_beats_naive(tiny_bench):
+    report, _ = tiny_bench
+    row = {r["method"]: r for r in report.rows}
+    assert row["naive"]["success_rate"] == 1.0 and row["toppra"]["success_rate"] == 1.0
+    assert row["planner"]["t_e_mean_s"] < row["toppra"]["t_e_mean_s"] < row["naive"]["t_e_mean_s"]
+    # the naive motion is the gentle one: far inside every limit, cups barely move
+    assert row["naive"]["max_constraint_ratio"] < 0.7 and row["naive"]["max_slip_mm"] < 1.0
+    assert row["planner"]["max_slip_mm"] < 2.0
+    for r in report.rows:
+        assert r["energy_mean_nm2s"] > 0
+
+
+def test_randomized_variants_are_seeded_and_within_their_spreads(scenario):
+    config = BenchConfig(episodes=5, families=("randomized",), seed=7)
+    a, b = draw_variants(config, scenario), draw_variants(config, scenario)
+    assert a == b and len(a) == 5 and len({v.mu_factor for v in a}) == 5
+    for v in a:
+        assert 0.85 <= v.mu_factor <= 1.15 and 0.9 <= v.payload_factor <= 1.1
+        assert np.all(np.abs(v.cup_shift_m) <= 0.010)
+        assert np.all((np.array(v.link_mass_factors) >= 0.9) & (np.array(v.link_mass_factors) <= 1.1))
+    assert draw_variants(BenchConfig(episodes=5, families=("randomized",), seed=8), scenario) != a
+
+
+def test_the_plant_gets_the_scaled_masses_the_planner_the_nominal_ones(scenario, tmp_path):
+    v = Variant("randomized", 0, mu_factor=0.9, cup_shift_m=((0.01, -0.01),) * 4,
+                link_mass_factors=(1.1,) * 8, payload_factor=0.95)
+    known, true = variant_scenarios(scenario, v, tmp_path)
+    assert known.cups.mu == pytest.approx(0.9 * scenario.cups.mu) and true.cups.mu == known.cups.mu
+    assert np.allclose(np.asarray(known.cups.positions_m)[:, :2] - np.asarray(scenario.cups.positions_m)[:, :2],
+                       [0.01, -0.01])
+    assert known.cups.mass_kg == scenario.cups.mass_kg and true.cups.mass_kg == pytest.approx(0.95 * 0.15)
+    m_nom, m_known, m_true = (s.robot_model().model for s in (scenario, known, true))
+    for i in range(1, m_nom.njoints):
+        assert m_known.inertias[i].mass == pytest.approx(m_nom.inertias[i].mass)
+        assert m_true.inertias[i].mass == pytest.approx(1.1 * m_nom.inertias[i].mass)
+
+
+def test_smooth_cruise_is_rest_to_rest_at_constant_speed():
+    T = 4.0
+    t = np.linspace(0.0, T, 40001)
+    s, sd, sdd = smooth_cruise(T)(t)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(1.0) and sd[0] == sd[-1] == 0.0
+    assert np.allclose(np.gradient(s, t), sd, atol=1e-4) and np.allclose(np.gradient(sd, t), sdd, atol=1e-3)
+    middle = (t > 1.0 + 1e-9) & (t < 3.0 - 1e-9)
+    assert np.allclose(sd[middle], 1.0 / 3.0)
+    assert np.max(np.abs(np.diff(sdd))) < 1e-3  # no acceleration jumps: the jerk is finite
+
+
+def test_naive_motion_keeps_the_tray_level_and_the_cups_stuck(tiny_bench, scenario, model):
+    level = LevelTrayPath(model, scenario.wrist_path())
+    T, check = tiny_bench[0].meta["naive_duration_s"], tiny_bench[0].meta["naive_check"]
+    assert check["stick_ratio_at_mu_low"] <= 0.5 and check["tau_ratio"] <= 0.5
+    traj = level_tray_trajectory(scenario, model, level, T, smooth_cruise(T), {})
+    assert traj.t_e == pytest.approx(T)
+    normals = np.array([model.tray_pose(q)[0][:, 2] for q in traj.q[::50]])
+    assert np.max(np.degrees(np.arccos(np.clip(normals[:, 2], -1, 1)))) < 0.1  # tray level
+    assert np.allclose(traj.qd[-1], 0.0, atol=1e-6) and traj.states()[-1, 0] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"episodes": 0}, "--episodes must be >= 1, got 0"),
+                                           ({"families": ("moon",)}, "unknown scenario family 'moon'"),
+                                           ({"methods": ("magic",)}, "unknown method 'magic'"),
+                                           ({"policy": "/no/such.zip"}, "policy file not found")])
+def test_bad_bench_options_are_one_line_errors(kwargs, match):
+    with pytest.raises(BenchError, match=match):
+        BenchConfig(**kwargs).check()
+
+
+def test_cli_bench_bad_input_exits_2_with_one_line(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "waiter_cli", "bench", "--episodes", "0", "--out", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert out.returncode == 2
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip() and "pybullet build" not in ln]
+    assert len(lines) == 1 and "--episodes must be >= 1, got 0" in lines[0], out.stderr
+    assert not list(tmp_path.iterdir())
