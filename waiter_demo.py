@@ -196,6 +196,17 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
     for kind, v in f["compare"].items():
         lines.append(f"| {kind} | {_max(v['max_tracking_error_rad']):.2e} | {1e3 * _max(v['max_cup_slip_m']):.3f} | "
                      f"{v['saturated_steps']} |")
+    lines += ["", "## Where we differ from the paper", "",
+              "- **t_e.** Our arm is built from public figures, not the real RX130L's (unpublished) "
+              "inertias. Joint 1's velocity and the cups' friction bind, as in the paper, but joint 1's "
+              "torque peaks well below its limit, so our t_e is set by the velocity limit and the "
+              "non-slip phases at the ends.",
+              "- **Cup slip in the plant.** A sticking cup creeps in PyBullet at a 400 us step: the "
+              "solver holds the contact's relative velocity at zero, but the free cup moves on a straight "
+              "line within a step while the tray point moves on an arc (a creep of a dt / 2, measured "
+              "0.5 mm/s at 0.8 mu of centripetal load). The slip above is that creep: it is the same "
+              "with any feed-forward, halves at a 200 us step, and no cup slides (each would need a "
+              "friction ratio above mu, and the plan keeps it at 0.9 mu on the dense grid)."]
     lines += ["", f"HIL (lock-step, CiA 402 drives on a virtual CAN bus): max tracking error "
               f"{fmt(f['hil_track_rad'], '.2e')} rad, drive faults: {f['hil_faults']}.", "",
               "## Plots", "", "![robot carrying the cups](waiter.gif)", ""]

@@ -1,0 +1,46 @@
+"""`waiter demo --quick` end to end, and an interrupted demo that leaves no run folder behind."""
+import json
+
+import imageio.v3 as iio
+import pytest
+
+import waiter_demo
+from waiter_cli import main
+
+
+def test_quick_demo_end_to_end(tmp_path):
+    assert main(["demo", "--quick", "--logs", str(tmp_path)]) in (0, 1)
+    (run,) = list(tmp_path.iterdir())
+    assert not run.name.endswith(".partial")
+    for stage_file in ("identification/identified.json", "plan/plan.npz", "plan/plan.json",
+                       "run/run.json", "run/compare.json", "hil/hil.json", "hil/hil.log"):
+        assert (run / stage_file).is_file(), stage_file
+    plan = json.loads((run / "plan" / "plan.json").read_text())
+    assert plan["solver"]["success"] and plan["t_e"] < plan["level_tray"]["toppra_t_e"]
+    report = (run / "report.md").read_text()
+    assert "| t_e (s) | 1.35 |" in report and f"{plan['t_e']:.3f}" in report
+    assert "cup slip through HIL (mm)" in report
+    frames = iio.imread(run / "waiter.gif", index=None)
+    assert frames.ndim == 4 and len(frames) > 10 and frames.std() > 0
+
+
+def test_interrupted_demo_leaves_nothing(tmp_path, monkeypatch):
+    calls = []
+
+    def interrupted(argv):
+        calls.append(argv[0])
+        if argv[0] == "plan":
+            raise KeyboardInterrupt
+        return 0
+
+    monkeypatch.setattr(waiter_demo, "_call", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        waiter_demo.run_demo(tmp_path / "logs", quick=True)
+    assert calls == ["identify", "plan"]
+    assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []
+
+
+def test_two_runs_never_share_a_folder(tmp_path):
+    first = waiter_demo._new_run_dir(tmp_path)
+    first.mkdir()
+    assert waiter_demo._new_run_dir(tmp_path) != first
