@@ -128,7 +128,8 @@ def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
                 mu_factor=float(rng.uniform(1 - config.mu_spread, 1 + config.mu_spread)),
                 cup_shift_m=tuple(map(tuple, rng.uniform(-config.cup_shift_m, config.cup_shift_m,
                                                          (nominal.cups.count, 2)))),
-                link_mass_factors=tuple(rng.uniform(1 - config.mass_spread, 1 + config.mass_spread, n_links)),
+                link_mass_factors=tuple(float(k) for k in
+                                        rng.uniform(1 - config.mass_spread, 1 + config.mass_spread, n_links)),
                 payload_factor=float(rng.uniform(1 - config.mass_spread, 1 + config.mass_spread))))
     return out
 
@@ -144,10 +145,10 @@ def scaled_urdf(urdf: Path, factors, out: Path) -> Path:
     for link, k in zip(links, factors):
         inertial = link.find("inertial")
         mass = inertial.find("mass")
-        mass.set("value", repr(float(mass.get("value")) * k))
+        mass.set("value", repr(float(mass.get("value")) * float(k)))
         inertia = inertial.find("inertia")
         for name in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"):
-            inertia.set(name, repr(float(inertia.get(name)) * k))
+            inertia.set(name, repr(float(inertia.get(name)) * float(k)))
     with atomic_path(out) as tmp:
         tree.write(tmp, encoding="unicode")
     return out

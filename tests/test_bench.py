@@ -54,7 +54,7 @@ def test_randomized_variants_are_seeded_and_within_their_spreads(scenario):
 
 def test_the_plant_gets_the_scaled_masses_the_planner_the_nominal_ones(scenario, tmp_path):
     v = Variant("randomized", 0, mu_factor=0.9, cup_shift_m=((0.01, -0.01),) * 4,
-                link_mass_factors=(1.1,) * 8, payload_factor=0.95)
+                link_mass_factors=tuple(np.full(8, 1.1)), payload_factor=0.95)  # numpy floats, as drawn
     known, true = variant_scenarios(scenario, v, tmp_path)
     assert known.cups.mu == pytest.approx(0.9 * scenario.cups.mu) and true.cups.mu == known.cups.mu
     assert np.allclose(np.asarray(known.cups.positions_m)[:, :2] - np.asarray(scenario.cups.positions_m)[:, :2],
