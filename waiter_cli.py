@@ -7,11 +7,12 @@ shows the traceback.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import traceback
 
-COMMAND_MODULES = ("waiter_env.cli", "planners.cli", "hil.cli")
+from waiter_env.cli import register, register_modules
+
+COMMAND_MODULES = ("planners.cli", "hil.cli")  # waiter_env.cli registers first
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
@@ -34,14 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--logs", default="logs", help="parent folder of the run folder (default logs)")
     demo.add_argument("--scenario", default=None, help="scenario TOML (default: the paper's)")
     demo.set_defaults(func=cmd_demo)
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
-                raise  # a real import error inside an existing module
-            continue
-        module.register(sub)
+    register(sub)
+    register_modules(sub, COMMAND_MODULES)
     return parser
 
 

@@ -19,15 +19,13 @@ from pathlib import Path
 # this script is benchmarks/hil.py: its folder on sys.path would shadow the hil package
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from hil.busload import BusLoadWarning  # noqa: E402
 from hil.runner import HilConfig, HilRig, jitter_stats  # noqa: E402
 from waiter_env.backend import SimBackend  # noqa: E402
-from waiter_env.plant import default_start  # noqa: E402
 from waiter_env.scenario import load_scenario  # noqa: E402
-from waiter_env.trajectory import Trajectory, rollout  # noqa: E402
+from waiter_env.trajectory import Trajectory, rest_to_rest_along_path  # noqa: E402
 
 REPEATS = 3
 PLAN_S = 1.5
@@ -36,18 +34,7 @@ PACED_S = 1.0
 
 def smooth_plan(scenario, t_e: float, ds: float = 0.05, n: int = 24) -> Trajectory:
     """Rest to rest along the path (bang-bang jerk on s), the tray level."""
-    model = scenario.robot_model()
-    dt = t_e / n
-    u = np.zeros((n, 4))
-    quarter = n // 4
-    jerk = ds / (2 * (quarter * dt) ** 3)
-    u[:quarter, 0], u[quarter:2 * quarter, 0] = jerk, -jerk
-    u[2 * quarter:3 * quarter, 0], u[3 * quarter:, 0] = -jerk, jerk
-    x0 = np.zeros(12)
-    x0[1:4] = default_start(scenario)[3:]
-    x_nodes = rollout(x0, u, np.full(n, dt))
-    return Trajectory.from_nodes(model, scenario.wrist_path(), np.linspace(0, t_e, n + 1), x_nodes, u,
-                                 scenario.plant.dt_s)
+    return rest_to_rest_along_path(scenario.robot_model(), scenario.wrist_path(), t_e, ds, n, scenario.plant.dt_s)
 
 
 def lockstep_rtf(scenario, plan, paced: bool = False) -> tuple[float, float, HilRig]:

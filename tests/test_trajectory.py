@@ -3,24 +3,13 @@ import numpy as np
 import pytest
 
 from waiter_env.errors import PlanFileError
-from waiter_env.trajectory import Trajectory, propagate, rollout, sample_chain
+from waiter_env.trajectory import Trajectory, propagate, rest_to_rest_along_path, sample_chain
 
 
 def small_plan(scenario, model, n=20, t_e=3.0):
     """Rest-to-rest motion along s from 0 to 0.3 with a smooth (bang-bang jerk) profile."""
-    dt = t_e / n
-    u = np.zeros((n, 4))
-    quarter = n // 4
-    jerk = 0.3 / (2 * (quarter * dt) ** 3)  # s rises by 0.3 over the four jerk phases
-    u[:quarter, 0], u[quarter:2 * quarter, 0] = jerk, -jerk
-    u[2 * quarter:3 * quarter, 0], u[3 * quarter:, 0] = -jerk, jerk
-    from waiter_env.plant import default_start
-    q0 = default_start(scenario)
-    x0 = np.zeros(12)
-    x0[1:4] = q0[3:]
-    x_nodes = rollout(x0, u, np.full(n, dt))
-    return Trajectory.from_nodes(model, scenario.wrist_path(), np.linspace(0, t_e, n + 1), x_nodes, u,
-                                 scenario.plant.dt_s, {"t_e": t_e})
+    return rest_to_rest_along_path(model, scenario.wrist_path(), t_e, 0.3, n, scenario.plant.dt_s,
+                                   {"t_e": t_e})
 
 
 def test_propagate_is_the_exact_integrator_chain():

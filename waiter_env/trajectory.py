@@ -152,3 +152,23 @@ class Trajectory:
         for key in ("t_nodes", "t"):
             if np.any(np.diff(getattr(self, key)) <= 0):
                 raise PlanFileError(f"{where}: {key} is not strictly increasing")
+
+
+def rest_to_rest_along_path(model: RobotModel, path: WristPath, t_e_s: float, ds: float, n: int,
+                            dt_s: float, meta: dict | None = None) -> Trajectory:
+    """A smooth test motion: s from 0 to ds in t_e_s, rest to rest, with a bang-bang jerk on s
+    (four equal phases) and the wrist held at its level-tray angles of the path start.
+
+    Slow enough settings keep every cup stuck; tests, benchmarks and examples use it where the
+    time-optimal plan would be too slow to make.
+    """
+    h = t_e_s / n
+    quarter = n // 4
+    jerk = ds / (2 * (quarter * h) ** 3)
+    u = np.zeros((n, P_DIM))
+    u[:quarter, 0], u[quarter:2 * quarter, 0] = jerk, -jerk
+    u[2 * quarter:3 * quarter, 0], u[3 * quarter:, 0] = -jerk, jerk
+    x0 = np.zeros(X_DIM)
+    x0[1:4] = model.level_tray_wrist(model.ik_wrist(path.position(0.0)))
+    x_nodes = rollout(x0, u, np.full(n, h))
+    return Trajectory.from_nodes(model, path, np.linspace(0.0, t_e_s, n + 1), x_nodes, u, dt_s, meta)
