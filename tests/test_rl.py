@@ -113,3 +113,19 @@ def test_20k_steps_of_ppo_improve_the_mean_return_over_the_untrained_policy(tmp_
     # the learning curve itself goes up: last 50 episodes against the first 50
     r = result.episode_returns
     assert r[-50:].mean() > r[:50].mean(), (r[:50].mean(), r[-50:].mean())
+
+
+def test_sac_option_trains_and_its_policy_acts_in_the_env(tmp_path):
+    from stable_baselines3 import SAC
+
+    cfg = TrainConfig(algo="sac", total_steps=96, n_envs=2, batch_size=32, seed=2, checkpoint_every=0,
+                      progress=False)
+    result = train(cfg, tmp_path)
+    model = load_model(result.files["policy"])
+    assert isinstance(model, SAC) and model.num_timesteps >= 96
+    env = gym.make(waiter_env.ENV_ID)
+    try:
+        actions, _, steps, _ = run_policy(RLPolicy(env.unwrapped, model), env, seed=0, max_steps=5)
+    finally:
+        env.close()
+    assert actions.shape == (steps, 4) and np.all(np.abs(actions) <= 1.0)
