@@ -14,7 +14,16 @@ from waiter_env.run import execute_plan
 from waiter_env.scenario import load_scenario
 from waiter_env.trajectory import Trajectory
 
-IDENTIFIED = Path(__file__).resolve().parents[1] / "logs" / "identified.json"
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory) -> Path:
+    """An identified.json made here by a short `waiter identify` (3 SLSQP iterations, one period)."""
+    from waiter_cli import main
+
+    out = tmp_path_factory.mktemp("identified")
+    assert main(["identify", "--out", str(out), "--max-iter", "3", "--periods", "1", "--quiet"]) == 0
+    return out / "identified.json"
 
 
 @functools.lru_cache(maxsize=1)
@@ -25,12 +34,11 @@ def paper_plan() -> Trajectory:
 
 
 @functools.lru_cache(maxsize=4)
-def paper_run(kind: str):
+def paper_run(kind: str, identified_path: Path | None = None):
     """The paper's plan executed in the plant with feed-forward ``kind``: (trace, summary)."""
     scenario = load_scenario()
     plan = paper_plan()
-    model = feedforward_model(scenario.robot_model(), kind, IDENTIFIED if kind == "identified" else None,
-                              cups=scenario.cups)
+    model = feedforward_model(scenario.robot_model(), kind, identified_path, cups=scenario.cups)
     with SimBackend(scenario, q0=plan.q[0]) as backend:
         trace = execute_plan(plan, backend, FeedForward(model), settle_s=0.1, progress=False)
     return trace, trace.summary(scenario.limits.tau_max_nm)
@@ -45,9 +53,8 @@ def test_paper_plan_with_feedforward_tracks_within_a_milliradian_below_the_torqu
     assert max(summary["max_cup_slip_m"]) < 2e-3
 
 
-@pytest.mark.skipif(not IDENTIFIED.is_file(), reason="logs/identified.json: run `waiter identify` first")
-def test_paper_plan_with_identified_feedforward_tracks_within_a_milliradian():
-    _, summary = paper_run("identified")
+def test_paper_plan_with_identified_feedforward_tracks_within_a_milliradian(identified):
+    _, summary = paper_run("identified", identified)
     assert max(summary["max_tracking_error_rad"]) < 1e-3
     assert summary["torque_within_limit"]
     assert max(summary["max_cup_slip_m"]) < 2e-3
