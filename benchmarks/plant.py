@@ -16,7 +16,7 @@ from waiter_env.plant import Plant
 from waiter_env.scenario import load_scenario
 
 STEPS = 5000
-REPEATS = 3
+REPEATS = 7
 
 
 def pd_rtf(plant: Plant, model, kp=4000.0, kd=300.0) -> float:
@@ -52,10 +52,12 @@ def main() -> None:
         for _ in tqdm(range(REPEATS), desc="plant benchmark"):
             rtfs.append(pd_rtf(plant, model))
             bares.append(bare_rtf(plant, model))
-    rtf, bare = max(rtfs), max(bares)
-    print(f"plant with cups under PD: {rtf:.2f} x real time; bare stepping: {bare:.2f} x")
-    print(json.dumps({"rtf": round(rtf, 3), "bare_rtf": round(bare, 3),
-                      "overhead": round(bare / rtf, 3), "steps": STEPS, "dt_s": plant.dt_s}))
+    # interleaved pairs, so a burst of load from elsewhere hits both sides of a ratio alike
+    rtf, bare = float(np.median(rtfs)), float(np.median(bares))
+    overhead = float(np.median(np.array(bares) / np.array(rtfs)))
+    print(f"plant with cups under PD: {rtf:.2f} x real time; bare stepping: {bare:.2f} x (medians of {REPEATS})")
+    print(json.dumps({"rtf": round(rtf, 3), "bare_rtf": round(bare, 3), "overhead": round(overhead, 3),
+                      "rtf_best": round(max(rtfs), 3), "steps": STEPS, "repeats": REPEATS, "dt_s": plant.dt_s}))
 
 
 if __name__ == "__main__":

@@ -182,7 +182,8 @@ class Plant:
 
     def _read_joints(self) -> None:
         states = pb.getJointStates(self.robot_id, self.joints, physicsClientId=self._cid)
-        self._q, self._qd = np.array([s[:2] for s in states]).T
+        q, qd = zip(*[s[:2] for s in states])
+        self._q, self._qd = np.array(q), np.array(qd)
 
     # --- stepping -----------------------------------------------------------------------------
     def step(self, tau_cmd_nm) -> None:
