@@ -21,6 +21,7 @@ from waiter_env.atomic import atomic_path
 from waiter_env.errors import WaiterError
 
 PAPER = {"t_e_s": 1.35, "tilt_deg": 75.0, "v_max_m_s": 6.2, "a_max_m_s2": 27.0}
+K_JERK_TIME_OPTIMAL = 1e-7  # a second plan with a 100x lighter jerk weight than the paper's k
 
 
 class StageError(WaiterError):
@@ -65,6 +66,9 @@ def _stages(d: Path, s: DemoSettings, scenario: str | None) -> int:
     stages = [
         ("identify", ["identify", "--out", str(ident.parent), *scen, *s.identify]),
         ("plan", ["plan", "--model", str(ident), "--out", str(plan.parent), *scen, *s.plan]),
+        ("plan, light jerk weight", ["plan", "--model", str(ident), "--out", str(d / "plan_light_k"),
+                                     "--k-jerk", str(K_JERK_TIME_OPTIMAL), "--no-level-check", "--no-plots",
+                                     *scen, *s.plan]),
         ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen]),
         ("hil", ["hil", "replay", str(plan), "--feedforward", "identified", "--model", str(ident),
                  "--cup-payload", "--out", str(d / "hil"), *scen]),
@@ -136,6 +140,7 @@ def collect_figures(d: Path) -> dict:
     load = lambda p: json.loads(p.read_text()) if p.is_file() else {}
     ident, plan = load(d / "identification" / "identified.json"), load(d / "plan" / "plan.json")
     run, hil = load(d / "run" / "run.json"), load(d / "hil" / "hil.json")
+    light = load(d / "plan_light_k" / "plan.json")
     compare = load(d / "run" / "compare.json")
     level = plan.get("level_tray", {})
     return {
@@ -143,6 +148,10 @@ def collect_figures(d: Path) -> dict:
         "v_max_m_s": plan.get("cup_v_max_m_s"), "a_max_m_s2": plan.get("cup_a_max_m_s2"),
         "active_fraction": plan.get("active_fraction"), "solver": plan.get("solver", {}),
         "constraint_ratio": plan.get("constraint_ratio", {}),
+        "light_k": {"t_e_s": light.get("t_e"), "tilt_deg": light.get("tilt_max_deg"),
+                    "torque_ratio": light.get("constraint_ratio", {}).get("torque_per_joint", [None])[0],
+                    "k": light.get("scenario", {}).get("ocp", {}).get("k_jerk")},
+        "torque_ratio_j1": (plan.get("constraint_ratio", {}).get("torque_per_joint") or [None])[0],
         "toppra_t_e_s": level.get("toppra_t_e"), "level_ocp_t_e_s": level.get("ocp_t_e"),
         "ident_rel_rms": ident.get("verification", {}).get("rel_rms_error"),
         "ident_rel_rms_nominal": ident.get("verification", {}).get("rel_rms_error_nominal"),
@@ -163,8 +172,12 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
     """report.md: the headline table of paper against ours, then the details and the plots."""
     fmt = lambda v, spec: "n/a" if v is None else format(v, spec)
     ident_max = _max(f["ident_rel_rms"])
+    light = f["light_k"]
     rows = [
-        ("t_e (s)", PAPER["t_e_s"], fmt(f["t_e_s"], ".3f")),
+        ("t_e (s), k = 1e-5 as in the paper", PAPER["t_e_s"], fmt(f["t_e_s"], ".3f")),
+        (f"t_e (s), k = {fmt(light['k'], 'g')}", "-", fmt(light["t_e_s"], ".3f")),
+        ("joint 1 torque / 90 % limit, k = 1e-5 and the lighter k", "at the limit",
+         f"{fmt(f['torque_ratio_j1'], '.2f')} and {fmt(light['torque_ratio'], '.2f')}"),
         ("largest tilt of the tray normal (deg)", PAPER["tilt_deg"], fmt(f["tilt_deg"], ".1f")),
         ("cups' v_max (m/s)", PAPER["v_max_m_s"], fmt(f["v_max_m_s"], ".2f")),
         ("cups' a_max (m/s^2)", PAPER["a_max_m_s2"], fmt(f["a_max_m_s2"], ".1f")),
@@ -197,10 +210,11 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
         lines.append(f"| {kind} | {_max(v['max_tracking_error_rad']):.2e} | {1e3 * _max(v['max_cup_slip_m']):.3f} | "
                      f"{v['saturated_steps']} |")
     lines += ["", "## Where we differ from the paper", "",
-              "- **t_e.** Our arm is built from public figures, not the real RX130L's (unpublished) "
-              "inertias. Joint 1's velocity and the cups' friction bind, as in the paper, but joint 1's "
-              "torque peaks well below its limit, so our t_e is set by the velocity limit and the "
-              "non-slip phases at the ends.",
+              "- **t_e.** With the paper's k = 1e-5 the jerk term of eq. (23) weighs heavily on our arm "
+              "(built from public figures, not the real RX130L's unpublished data): joint 1's velocity and "
+              "the cups' friction bind, its torque does not. With a lighter k the solution is nearly "
+              "time-optimal in the paper's sense, joint 1's torque and velocity both near their limits, "
+              "and t_e comes out close to the paper's 1.35 s.",
               "- **Cup slip in the plant.** A sticking cup creeps in PyBullet at a 400 us step: the "
               "solver holds the contact's relative velocity at zero, but the free cup moves on a straight "
               "line within a step while the tray point moves on an arc (a creep of a dt / 2, measured "

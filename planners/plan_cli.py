@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("logs/plan"), help="output folder (default logs/plan)")
     p.add_argument("--mu", type=float, default=None, help="cup friction coefficient (default: the scenario's)")
     p.add_argument("--intervals", type=int, default=None, help="shooting intervals (default: the scenario's, 250)")
+    p.add_argument("--k-jerk", type=float, default=None,
+                   help="weight k of u^T u in the cost, eq. (23) (default: the scenario's, the paper's 1e-5)")
     p.add_argument("--no-level-check", action="store_true",
                    help="skip the level-tray OCP that checks the TOPP-RA baseline")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
@@ -40,6 +42,10 @@ def cmd_plan(args) -> int:
         if not args.mu > 0:
             raise PlanOptionError(f"--mu must be > 0, got {args.mu}")
         scenario = scenario.replace(cups__mu=args.mu)
+    if args.k_jerk is not None:
+        if not (args.k_jerk >= 0 and args.k_jerk < float("inf")):
+            raise PlanOptionError(f"--k-jerk must be a finite number >= 0, got {args.k_jerk}")
+        scenario = scenario.replace(ocp__k_jerk=args.k_jerk)
     if args.intervals is not None and args.intervals < 2:
         raise PlanOptionError(f"--intervals must be >= 2, got {args.intervals}")
     nominal = scenario.robot_model()

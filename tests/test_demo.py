@@ -18,7 +18,9 @@ def test_quick_demo_end_to_end(tmp_path):
     plan = json.loads((run / "plan" / "plan.json").read_text())
     assert plan["solver"]["success"] and plan["t_e"] < plan["level_tray"]["toppra_t_e"]
     report = (run / "report.md").read_text()
-    assert "| t_e (s) | 1.35 |" in report and f"{plan['t_e']:.3f}" in report
+    assert "| t_e (s), k = 1e-5 as in the paper | 1.35 |" in report and f"{plan['t_e']:.3f}" in report
+    light = json.loads((run / "plan_light_k" / "plan.json").read_text())
+    assert light["solver"]["success"] and light["t_e"] < plan["t_e"]  # a lighter jerk weight is faster
     assert "cup slip through HIL (mm)" in report
     frames = iio.imread(run / "waiter.gif", index=None)
     assert frames.ndim == 4 and len(frames) > 10 and frames.std() > 0
