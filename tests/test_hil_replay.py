@@ -55,7 +55,7 @@ def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run, pap
     assert np.all(np.abs(hil_slip - direct_slip) < 2e-4), (hil_slip, direct_slip)  # HIL adds no slip
     if direct_slip.max() >= 1e-3:
         pytest.xfail(f"the {paper_plan[1]} plan itself slips {direct_slip.max() * 1e3:.2f} mm in the direct "
-                     f"plant run (HIL: {hil_slip.max() * 1e3:.2f} mm): a planner/plant matter, not the bus")
+                     f"plant run (HIL: {hil_slip.max() * 1e3:.2f} mm): PyBullet's sticking creep at a 400 us step (waiter_env/plant.py), not the bus")
     assert np.all(hil_slip < 1e-3)
 
 
