@@ -1,11 +1,10 @@
 """The planner-vs-RL benchmark: a tiny run on the paper's scenario, the randomized variants, the
 naive motion, bad input."""
 import csv
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from test_cli_errors import error_line, waiter
 
 from planners.bench import (METHODS, BenchConfig, BenchError, Variant, draw_variants, level_tray_trajectory,
                             run_bench, smooth_cruise, variant_scenarios)
@@ -98,9 +97,7 @@ def test_bad_bench_options_are_one_line_errors(kwargs, match):
 
 
 def test_cli_bench_bad_input_exits_2_with_one_line(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "waiter_cli", "bench", "--episodes", "0", "--out", str(tmp_path)],
-                         capture_output=True, text=True)
+    out = waiter("bench", "--episodes", "0", "--out", str(tmp_path))
     assert out.returncode == 2
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip() and "pybullet build" not in ln]
-    assert len(lines) == 1 and "--episodes must be >= 1, got 0" in lines[0], out.stderr
+    assert "--episodes must be >= 1, got 0" in error_line(out)
     assert not list(tmp_path.iterdir())

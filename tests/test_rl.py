@@ -1,11 +1,10 @@
 """RL baseline: the shipped policy, training outputs, observation scaling, bad input, learning (slow)."""
 import json
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from test_cli_errors import error_line, waiter
 
 import waiter_env
 from planners.rl import (SHIPPED_POLICY, RLPolicy, TrainConfig, TrainingError, build_model, evaluate,
@@ -77,11 +76,9 @@ def test_bad_training_options_are_one_line_errors(changes, match):
 
 
 def test_cli_train_bad_input_exits_2_with_one_line(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "waiter_cli", "train", "--steps", "-5", "--out", str(tmp_path)],
-                         capture_output=True, text=True)
+    out = waiter("train", "--steps", "-5", "--out", str(tmp_path))
     assert out.returncode == 2
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip() and "pybullet build" not in ln]
-    assert len(lines) == 1 and "-5" in lines[0], out.stderr
+    assert "-5" in error_line(out)
     assert not list(tmp_path.iterdir())
 
 
