@@ -41,7 +41,7 @@ class HilBackend:
         self.plant = Plant(scenario, PlantConfig(gui=gui, with_cups=with_cups, noise=noise,
                                                  solver_iterations=solver_iterations), q0)
         self.dt_s = self.plant.dt_s
-        self.n_cups = len(self.plant.cups.ids)
+        self.n_cups = self.plant.cups.count
         model = scenario.robot_model(friction=False)
         self._limits = (np.asarray(model.q_min_rad), np.asarray(model.q_max_rad),
                         np.asarray(scenario.limits.qd_max_rad_s, float), np.asarray(scenario.limits.tau_max_nm, float))

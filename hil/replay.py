@@ -74,7 +74,7 @@ def run_figures(trace: dict, tau_max_nm, t_e_s: float | None, final_slip_m, wall
 def summarize(rig: HilRig, trace: dict, wall_s: float, extra: dict) -> dict:
     """The hil.json content: run.json's keys, then the bus and the drives."""
     plant = rig.plant
-    has_cups = bool(plant.cups.ids)
+    has_cups = plant.cups.count > 0
     out = {
         **run_figures(trace, plant.tau_max_nm, extra.pop("t_e_s", None),
                       plant.cup_slip_m() if has_cups else np.zeros(0), wall_s),

@@ -180,7 +180,7 @@ class HilRig:
         tr.statusword.append([d.sm.statusword for d in self.station.drives])
         if self.master is not None:
             tr.position_actual.append(self.master.position_actual_rad.copy())
-        if self.plant.cups.ids and len(tr.cycle_t_s) % CUP_SAMPLE_CYCLES == 1:
+        if self.plant.cups.count and len(tr.cycle_t_s) % CUP_SAMPLE_CYCLES == 1:
             tr.cup_t_s.append(self.plant.steps * self.dt_s)
             tr.cup_slip_m.append(self.plant.cup_slip_m())
 

@@ -35,7 +35,7 @@ def test_time_optimal_beats_level_tray_beats_naive(tiny_bench):
     assert row["planner"]["t_e_mean_s"] < row["toppra"]["t_e_mean_s"] < row["naive"]["t_e_mean_s"]
     # the naive motion is the gentle one: far inside every limit, cups barely move
     assert row["naive"]["max_constraint_ratio"] < 0.7 and row["naive"]["max_slip_mm"] < 1.0
-    assert row["planner"]["max_slip_mm"] < 2.0
+    assert row["planner"]["max_slip_mm"] < 1.0
     for r in report.rows:
         assert r["energy_mean_nm2s"] > 0
 

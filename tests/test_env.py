@@ -248,7 +248,7 @@ def test_planned_trajectory_policy_succeeds_at_the_plans_t_e(scenario):
         env.close()
     assert info["success"], info["failure"]
     assert abs(info["t_s"] - plan.t_e) <= env.unwrapped.control_dt_s + 1e-9
-    assert max(info["cup_slip_m"]) < 2e-3
+    assert max(info["cup_slip_m"]) < 1e-3
     # the documented reward: 10 for the path, 10 for success, -1 per second, -1 per mm of slip
     assert abs(terms["progress"] - 10.0) < 10 * 1e-3 and terms["terminal"] == 10.0
     assert abs(terms["time"] + info["t_s"]) < 1e-6

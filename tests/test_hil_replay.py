@@ -48,15 +48,12 @@ def test_paper_plan_through_hil_tracks_within_twice_the_direct_run(hil_run, dire
     assert np.all(hil_err <= 2.0 * direct_err + 1e-6), (hil_err, direct_err)
 
 
-def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run, paper_plan):
+def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run):
     result, _ = hil_run
     _, direct_slip = direct_run
     hil_slip = np.array(result.summary["final_cup_slip_m"])
     assert np.all(np.abs(hil_slip - direct_slip) < 2e-4), (hil_slip, direct_slip)  # HIL adds no slip
-    if direct_slip.max() >= 1e-3:
-        pytest.xfail(f"the {paper_plan[1]} plan itself slips {direct_slip.max() * 1e3:.2f} mm in the direct "
-                     f"plant run (HIL: {hil_slip.max() * 1e3:.2f} mm): PyBullet's sticking creep at a 400 us step (waiter_env/plant.py), not the bus")
-    assert np.all(hil_slip < 1e-3)
+    assert np.all(hil_slip < 1e-3), hil_slip
 
 
 def test_paper_plan_can_log_replays_to_an_identical_trace(scenario, hil_run, paper_plan, tmp_path):

@@ -51,6 +51,18 @@ def test_cups_start_to_slide_at_atan_mu(scenario, model, axis_E):
     assert np.all(np.abs(np.degrees(onset) - np.degrees(np.arctan(mu))) < 1.0), np.degrees(onset)
 
 
+def test_nothing_but_the_tray_holds_a_cup(scenario, model):
+    """On a tray held at 35 deg the cups' joints give way in every direction: each cup slides off
+    the tray, drops below it and is reported as fallen."""
+    q = tilted_pose(model, default_start(scenario), [0.0, 1.0, 0.0], np.radians(35.0))
+    with Plant(scenario, q0=q) as plant:
+        while plant.t_s < 1.5:
+            plant.step(hold_torque(model, plant, q))
+        below_tray = plant.cup_positions_E()[:, 2]
+        assert plant.cup_fell().all()
+    assert np.all(below_tray < -0.1), below_tray
+
+
 def test_cups_stay_put_on_a_level_tray_held_still(scenario, model):
     with Plant(scenario) as plant:
         q_ref = plant.q

@@ -34,12 +34,14 @@ def paper_plan() -> Trajectory:
 
 
 @functools.lru_cache(maxsize=4)
-def paper_run(kind: str, identified_path: Path | None = None):
-    """The paper's plan executed in the plant with feed-forward ``kind``: (trace, summary)."""
+def paper_run(kind: str, identified_path: Path | None = None, plant_mu: float | None = None):
+    """The paper's plan executed in the plant with feed-forward ``kind``: (trace, summary).
+    ``plant_mu``: the cups' friction in the plant, if not the scenario's."""
     scenario = load_scenario()
     plan = paper_plan()
     model = feedforward_model(scenario.robot_model(), kind, identified_path, cups=scenario.cups)
-    with SimBackend(scenario, q0=plan.q[0]) as backend:
+    plant_scenario = scenario if plant_mu is None else scenario.replace(cups__mu=plant_mu)
+    with SimBackend(plant_scenario, q0=plan.q[0]) as backend:
         trace = execute_plan(plan, backend, FeedForward(model), settle_s=0.1, progress=False)
     return trace, trace.summary(scenario.limits.tau_max_nm)
 
@@ -49,15 +51,14 @@ def test_paper_plan_with_feedforward_tracks_within_a_milliradian_below_the_torqu
     assert max(summary["max_tracking_error_rad"]) < 1e-3
     assert summary["torque_within_limit"] and summary["saturated_steps"] == 0
     assert max(summary["max_torque_ratio"]) > 0.4  # the plan does load the arm
-    # the plant's contact integration creeps (test_slip_is_an_integration_artifact_of_the_plant_step)
-    assert max(summary["max_cup_slip_m"]) < 2e-3
+    assert max(summary["max_cup_slip_m"]) < 1e-3
 
 
 def test_paper_plan_with_identified_feedforward_tracks_within_a_milliradian(identified):
     _, summary = paper_run("identified", identified)
     assert max(summary["max_tracking_error_rad"]) < 1e-3
     assert summary["torque_within_limit"]
-    assert max(summary["max_cup_slip_m"]) < 2e-3
+    assert max(summary["max_cup_slip_m"]) < 1e-3
 
 
 def test_pd_alone_tracks_at_least_five_times_worse():
@@ -68,22 +69,13 @@ def test_pd_alone_tracks_at_least_five_times_worse():
     assert max(pd["rms_tracking_error_rad"]) >= 5 * max(ff["rms_tracking_error_rad"])
 
 
-@pytest.mark.slow
-def test_slip_is_an_integration_artifact_of_the_plant_step():
-    """The same plan at a 200 us plant step: the slip halves (first order in dt) and every cup
-    stays within 1 mm, so the 400 us creep is PyBullet's, not the controller's."""
-    base = load_scenario()
-    plan = paper_plan()
-    fine = base.replace(plant__dt_s=2e-4)
-    fine_plan = Trajectory.from_nodes(base.robot_model(), fine.wrist_path(), plan.t_nodes, plan.x_nodes,
-                                      plan.u, 2e-4)
-    model = feedforward_model(fine.robot_model(), "nominal", cups=fine.cups)
-    with SimBackend(fine, q0=fine_plan.q[0]) as backend:
-        trace = execute_plan(fine_plan, backend, FeedForward(model), settle_s=0.1, progress=False)
-    slip_fine = trace.cup_slip_m.max(axis=0)
-    slip_coarse = np.array(paper_run("nominal")[1]["max_cup_slip_m"])
-    assert np.all(slip_fine < 1e-3)
-    assert np.allclose(slip_fine / slip_coarse, 0.5, atol=0.1)
+def test_the_cups_hold_only_by_the_friction_the_plan_counted_on():
+    """The plan keeps the cups within 0.9 mu = 0.306 all along. On a tray with mu = 0.30, just
+    below that, the same motion slides them by millimetres; with the scenario's 0.34 they stick."""
+    _, sticking = paper_run("nominal")
+    _, slicker = paper_run("nominal", plant_mu=0.30)
+    assert max(sticking["max_cup_slip_m"]) < 1e-3
+    assert max(slicker["max_cup_slip_m"]) > 5e-3
 
 
 def small_plan_file(tmp_path, scenario, model):

@@ -43,7 +43,7 @@ class SimBackend:
         config = PlantConfig(gui=gui, with_cups=with_cups, noise=noise, solver_iterations=solver_iterations)
         self.plant = Plant(scenario, config, q0)
         self.dt_s = self.plant.dt_s
-        self.n_cups = len(self.plant.cups.ids)
+        self.n_cups = self.plant.cups.count
         if gains is None:
             gains = default_gains(scenario.robot_model(friction=False), self.plant.q0, self.dt_s)
         self.pd = CascadedPD(gains, self.dt_s)

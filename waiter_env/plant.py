@@ -4,13 +4,9 @@ One ``BulletClient`` per plant, never the default client. The only dynamics are 
 (inertias from the file, PyBullet's link and joint damping off) plus the scenario's joint
 friction, and the cups rest on the tray with isotropic Coulomb friction mu (eq. 17).
 
-A known limit at 400 us: a sticking cup on an accelerating tray creeps. Bullet holds the
-contact's relative *velocity* at zero, but within a step the free cup moves on a straight line
-while the tray point moves on an arc, and that offset of a dt^2 / 2 per step is never corrected:
-a creep of a dt / 2 (0.5 mm/s measured on a tray turning at 0.8 mu of centripetal load, which is
-that figure). Bullet's friction anchors remove it but add static friction (cups then slid at 24
-deg instead of atan(mu) = 18.8 deg), so they stay off: slip onset is exact, and the creep is
-reported as what it is.
+The cups are links of the robot's multibody, each hung from the tray by a free 6-DOF joint chain
+(``cup_links``): PyBullet then integrates their offsets in E, and a sticking cup does not creep as
+a loose world body does at 400 us. Their only hold is the contact with the tray.
 
 Joint friction: the viscous part is applied as a torque each step; the Coulomb part is applied
 by PyBullet's joint velocity motor with target 0 and a force bound equal to the Coulomb torque.
@@ -20,16 +16,22 @@ without the chatter an explicit sign() torque has at 400 us.
 """
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
+from . import cup_links
 from .scenario import Scenario
 
 FLOOR_Z_M = -0.6  # the pedestal in the URDF is 0.6 m high
 CUP_FOOT_RADIUS_M = 0.003
+# collision groups: robot links touch neither each other nor the tray, the cups touch everything
+FLOOR, ARM, TRAY, CUP = 1, 2, 4, 8
+COLLIDES_WITH = {ARM: FLOOR | CUP, TRAY: FLOOR | CUP, CUP: FLOOR | ARM | TRAY | CUP}
 
 
 @dataclass(frozen=True)
@@ -66,8 +68,16 @@ class PlantConfig:
 
 @dataclass
 class CupBodies:
-    ids: list[int] = field(default_factory=list)
+    """The cups in the robot's multibody: link indices (n,), slide joints (n, 3) along E's x, y, z,
+    and their start points in E (n, 3) m."""
+
+    links: list[int] = field(default_factory=list)
+    slide_joints: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), int))
     start_E: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def count(self) -> int:
+        return len(self.links)
 
 
 class Plant:
@@ -102,60 +112,73 @@ class Plant:
                                     numSubSteps=0)
         floor = c.createCollisionShape(pb.GEOM_PLANE)
         self.floor_id = c.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])
-        self.robot_id = c.loadURDF(str(self.scenario.urdf), useFixedBase=True,
-                                   flags=pb.URDF_USE_INERTIA_FROM_FILE)
+        self.robot_id = self._load_robot()
         self.joints = list(range(6))
         self.tray_link = self._link_index("tray")
-        # PyBullet multiplies the two bodies' coefficients: 1.0 here leaves the cups' mu
-        for link in range(-1, c.getNumJoints(self.robot_id)):
-            c.changeDynamics(self.robot_id, link, linearDamping=0.0, angularDamping=0.0,
-                             jointDamping=0.0, lateralFriction=1.0, spinningFriction=0.0,
-                             rollingFriction=0.0, restitution=0.0)
-        c.changeDynamics(self.robot_id, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING)
+        self.cups = self._find_cups() if self.config.with_cups else CupBodies()
+        self._set_link_dynamics()
         self._check_friction_set()
         # Coulomb friction as the velocity motor's force bound (see the module docstring)
         c.setJointMotorControlArray(self.robot_id, self.joints, pb.VELOCITY_CONTROL,
                                     targetVelocities=[0.0] * 6, forces=list(self.friction.coulomb_nm))
+        self._free_cup_joints()
         self._set_joints(self.q0, np.zeros(6))
-        self.cups = self._make_cups() if self.config.with_cups else CupBodies()
+
+    def _load_robot(self) -> int:
+        """The scenario's URDF, with the cups appended under the tray when the plant has cups."""
+        flags = pb.URDF_USE_INERTIA_FROM_FILE
+        if not self.config.with_cups:
+            return self.client.loadURDF(str(self.scenario.urdf), useFixedBase=True, flags=flags)
+        text = cup_links.with_cups(Path(self.scenario.urdf).read_text(), self.scenario.cups, CUP_FOOT_RADIUS_M)
+        flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+        with tempfile.TemporaryDirectory(prefix="waiter_plant_") as tmp:
+            urdf = Path(tmp) / "robot_with_cups.urdf"
+            urdf.write_text(text)
+            return self.client.loadURDF(str(urdf), useFixedBase=True, flags=flags)
+
+    def _find_cups(self) -> CupBodies:
+        n = self.scenario.cups.count
+        links = [self._link_index(cup_links.cup_link_name(i)) for i in range(n)]
+        slides = [[self._link_index(cup_links.slide_joint_name(i, a)) for a in cup_links.SLIDE_AXES]
+                  for i in range(n)]
+        return CupBodies(links, np.array(slides, int).reshape(n, 3), np.array(self.scenario.cups.positions_m, float))
+
+    def _set_link_dynamics(self) -> None:
+        """No hidden damping anywhere; mu on the cups and 1.0 elsewhere (PyBullet multiplies the
+        two bodies' coefficients); collision groups (``COLLIDES_WITH``); no sleeping."""
+        c = self.client
+        for link in range(-1, c.getNumJoints(self.robot_id)):
+            is_cup = link in self.cups.links
+            c.changeDynamics(self.robot_id, link, linearDamping=0.0, angularDamping=0.0,
+                             jointDamping=0.0, lateralFriction=self.scenario.cups.mu if is_cup else 1.0,
+                             spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
+            if link >= 0:
+                group = CUP if is_cup else TRAY if link == self.tray_link else ARM
+                c.setCollisionFilterGroupMask(self.robot_id, link, group, COLLIDES_WITH[group])
+        c.changeDynamics(self.robot_id, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING)
+
+    def _free_cup_joints(self) -> None:
+        """Switch off PyBullet's default motors on the cups' joints: nothing but contact holds a cup."""
+        c = self.client
+        slides = self.cups.slide_joints.ravel().tolist()
+        if slides:
+            c.setJointMotorControlArray(self.robot_id, slides, pb.VELOCITY_CONTROL, forces=[0.0] * len(slides))
+        for link in self.cups.links:
+            c.setJointMotorControlMultiDof(self.robot_id, link, pb.POSITION_CONTROL, targetPosition=[0, 0, 0, 1],
+                                           positionGain=0.0, velocityGain=0.0, force=[0.0, 0.0, 0.0])
 
     def _check_friction_set(self) -> None:
         for link in range(-1, self.client.getNumJoints(self.robot_id)):
+            want = self.scenario.cups.mu if link in self.cups.links else 1.0
             info = self.client.getDynamicsInfo(self.robot_id, link)
-            if info[1] != 1.0:
-                raise RuntimeError(f"PyBullet kept lateral friction {info[1]} on robot link {link}")
+            if info[1] != want:
+                raise RuntimeError(f"PyBullet kept lateral friction {info[1]} on link {link}, not {want}")
 
     def _link_index(self, name: str) -> int:
         for j in range(self.client.getNumJoints(self.robot_id)):
             if self.client.getJointInfo(self.robot_id, j)[12].decode() == name:
                 return j
         raise ValueError(f"the URDF has no link {name!r}")
-
-    def _make_cups(self) -> CupBodies:
-        """Each cup: a uniform solid cylinder (mass, radius, height of the scenario) that stands
-        on a foot ring, modelled as three small spheres on its rim. Three point contacts per cup
-        carry the same Coulomb cone as a flat base (the slip condition of eq. 17 does not depend
-        on the contact area) at three quarters of the solver cost of a cylinder's four."""
-        c, spec = self.client, self.scenario.cups
-        r, h, m = spec.radius_m, spec.height_m, spec.mass_kg
-        angles = 2.0 * np.pi * np.arange(3) / 3.0
-        feet = [[(r - CUP_FOOT_RADIUS_M) * np.cos(a), (r - CUP_FOOT_RADIUS_M) * np.sin(a),
-                 -h / 2.0 + CUP_FOOT_RADIUS_M] for a in angles]
-        shape = c.createCollisionShapeArray([pb.GEOM_SPHERE] * 3, radii=[CUP_FOOT_RADIUS_M] * 3,
-                                            collisionFramePositions=feet)
-        visual = c.createVisualShape(pb.GEOM_CYLINDER, radius=r, length=h, rgbaColor=[0.9, 0.9, 0.92, 1.0])
-        inertia = [m * (3 * r**2 + h**2) / 12.0] * 2 + [m * r**2 / 2.0]
-        R, p = self.tray_pose()
-        orn = _quat_from_matrix(R)
-        ids = []
-        for pos_E in spec.positions_m:
-            cup = c.createMultiBody(m, shape, visual, list(p + R @ pos_E), orn)
-            c.changeDynamics(cup, -1, localInertiaDiagonal=inertia, lateralFriction=spec.mu,
-                             spinningFriction=0.0, rollingFriction=0.0, restitution=0.0,
-                             linearDamping=0.0, angularDamping=0.0,
-                             activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING)
-            ids.append(cup)
-        return CupBodies(ids, np.array(spec.positions_m, float))
 
     # --- state --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, q0=None) -> None:
@@ -238,30 +261,22 @@ class Plant:
         state = self.client.getLinkState(self.robot_id, self.tray_link, computeForwardKinematics=True)
         return _matrix_from_quat(state[5]), np.array(state[4])
 
-    def tray_velocity(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tray frame E: linear velocity of its origin (3,) m/s and angular velocity (3,) rad/s, world."""
-        state = self.client.getLinkState(self.robot_id, self.tray_link, computeLinkVelocity=True,
-                                         computeForwardKinematics=True)
-        R, p_E = _matrix_from_quat(state[5]), np.array(state[4])
-        v_com, w = np.array(state[6]), np.array(state[7])
-        return v_com + np.cross(w, p_E - np.array(state[0])), w
-
     def cup_positions_E(self) -> np.ndarray:
         """Cup centres of mass in the tray frame E, (n_cups, 3) m."""
-        R, p = self.tray_pose()
-        pos = [self.client.getBasePositionAndOrientation(c)[0] for c in self.cups.ids]
-        return (np.array(pos).reshape(-1, 3) - p) @ R
+        return self.cups.start_E + self._cup_slides()[0]
 
     def cup_velocities_E(self) -> np.ndarray:
         """Cup velocities relative to the tray, in E, (n_cups, 3) m/s."""
-        R, p = self.tray_pose()
-        v_E, w = self.tray_velocity()
-        out = []
-        for c in self.cups.ids:
-            pos = np.array(self.client.getBasePositionAndOrientation(c)[0])
-            v = np.array(self.client.getBaseVelocity(c)[0])
-            out.append(R.T @ (v - v_E - np.cross(w, pos - p)))
-        return np.array(out).reshape(-1, 3)
+        return self._cup_slides()[1]
+
+    def _cup_slides(self) -> tuple[np.ndarray, np.ndarray]:
+        """The slide joints' positions and velocities, each (n_cups, 3): the offsets in E."""
+        n = self.cups.count
+        if n == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        states = pb.getJointStates(self.robot_id, self.cups.slide_joints.ravel().tolist(), physicsClientId=self._cid)
+        x, v = np.array([s[:2] for s in states]).T
+        return x.reshape(n, 3), v.reshape(n, 3)
 
     def cup_slip_m(self) -> np.ndarray:
         """Each cup's displacement in E since reset, (n_cups,) m."""
@@ -297,11 +312,6 @@ def default_start(scenario: Scenario) -> np.ndarray:
     model = scenario.robot_model(friction=False)
     q123 = model.ik_wrist(scenario.wrist_path().position(0.0))
     return np.concatenate([q123, model.level_tray_wrist(q123)])
-
-
-def _quat_from_matrix(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_matrix(R).as_quat().tolist()
 
 
 def _matrix_from_quat(quat) -> np.ndarray:
