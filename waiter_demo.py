@@ -214,13 +214,7 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
               "(built from public figures, not the real RX130L's unpublished data): joint 1's velocity and "
               "the cups' friction bind, its torque does not. With a lighter k the solution is nearly "
               "time-optimal in the paper's sense, joint 1's torque and velocity both near their limits, "
-              "and t_e comes out close to the paper's 1.35 s.",
-              "- **Cup slip in the plant.** A sticking cup creeps in PyBullet at a 400 us step: the "
-              "solver holds the contact's relative velocity at zero, but the free cup moves on a straight "
-              "line within a step while the tray point moves on an arc (a creep of a dt / 2, measured "
-              "0.5 mm/s at 0.8 mu of centripetal load). The slip above is that creep: it is the same "
-              "with any feed-forward, halves at a 200 us step, and no cup slides (each would need a "
-              "friction ratio above mu, and the plan keeps it at 0.9 mu on the dense grid)."]
+              "and t_e comes out close to the paper's 1.35 s."]
     lines += ["", f"HIL (lock-step, CiA 402 drives on a virtual CAN bus): max tracking error "
               f"{fmt(f['hil_track_rad'], '.2e')} rad, drive faults: {f['hil_faults']}.", "",
               "## Plots", "", "![robot carrying the cups](waiter.gif)", ""]
