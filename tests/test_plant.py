@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from waiter_env.plant import MeasurementNoise, Plant, PlantConfig, default_start
+from waiter_env.plant import MeasurementNoise, Plant, PlantConfig, _matrix_from_quat, default_start
 
 
 def hold_torque(model, plant, q_ref, qd_ref=np.zeros(6), omega_rad_s=100.0):
@@ -27,13 +27,15 @@ def tilted_pose(model, q_start, axis_E, angle_rad):
     return np.concatenate([q_start[:3], model.wrist_angles(q_start[:3], R, near=q_start[3:])])
 
 
-@pytest.mark.parametrize("axis_E", [[0.0, 1.0, 0.0], [1.0, -1.0, 0.0]], ids=["tray-axis", "diagonal"])
-def test_cups_start_to_slide_at_atan_mu(scenario, model, axis_E):
+@pytest.mark.parametrize("axis_E,rotation", [([0.0, 1.0, 0.0], False), ([1.0, -1.0, 0.0], False),
+                                             ([0.0, 1.0, 0.0], True)],
+                         ids=["tray-axis", "diagonal", "tray-axis-rotating-cups"])
+def test_cups_start_to_slide_at_atan_mu(scenario, model, axis_E, rotation):
     """Tilt the still tray slowly (2 deg/s from 15 deg); each cup slides within 1 deg of atan(mu)."""
     mu = scenario.cups.mu
     q_start = default_start(scenario)
     rate, first = np.radians(2.0), np.radians(15.0)
-    plant = Plant(scenario, q0=tilted_pose(model, q_start, axis_E, first))
+    plant = Plant(scenario, PlantConfig(cup_rotation=rotation), q0=tilted_pose(model, q_start, axis_E, first))
     onset = np.full(4, np.nan)
     start_E = plant.cup_positions_E()
     try:
@@ -61,6 +63,26 @@ def test_nothing_but_the_tray_holds_a_cup(scenario, model):
         below_tray = plant.cup_positions_E()[:, 2]
         assert plant.cup_fell().all()
     assert np.all(below_tray < -0.1), below_tray
+
+
+@pytest.mark.parametrize("rotation", [False, True], ids=["upright", "rotating"])
+def test_tall_cups_tip_only_when_they_may_rotate(scenario, model, rotation):
+    """Cups 0.2 m tall and 0.02 m in radius tip past tan(theta) = r / (h / 2) = 0.2, i.e. 11.3
+    deg, well before they slide: on a tray held at 15 deg, rotating cups fall over, upright ones
+    (the default) stand."""
+    tall = scenario.replace(cups__height_m=0.2, cups__radius_m=0.02,
+                            cups__positions_m=scenario.cups.positions_m * [1, 1, 0] + [0, 0, 0.1])
+    q = tilted_pose(model, default_start(tall), [0.0, 1.0, 0.0], np.radians(15.0))
+    with Plant(tall, PlantConfig(cup_rotation=rotation), q0=q) as plant:
+        while plant.t_s < 1.0:
+            plant.step(hold_torque(model, plant, q))
+        R_tray, _ = plant.tray_pose()
+        axes = [_matrix_from_quat(plant.client.getLinkState(plant.robot_id, link)[5])[:, 2] for link in plant.cups.links]
+    tilt_deg = np.degrees(np.arccos(np.clip([a @ R_tray[:, 2] for a in axes], -1.0, 1.0)))
+    if rotation:
+        assert np.all(tilt_deg > 45.0), tilt_deg
+    else:
+        assert np.all(tilt_deg < 0.01), tilt_deg
 
 
 def test_cups_stay_put_on_a_level_tray_held_still(scenario, model):

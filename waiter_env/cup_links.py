@@ -1,17 +1,23 @@
 """The cups as URDF links that hang from the tray by free joints, so that PyBullet integrates them
 in tray-relative coordinates.
 
-Each cup is a free body: three prismatic joints along the axes of E and a spherical joint, none
-with a limit, a motor, damping or friction, carry it from its Table 2 point. Nothing holds it but
-its contact with the tray, where PyBullet's solver applies Coulomb friction (eq. 17) as before.
+Three prismatic joints along the axes of E carry each cup from its Table 2 point, without a limit,
+a motor, damping or friction. Nothing holds the cup but its contact with the tray, where PyBullet's
+solver applies Coulomb friction (eq. 17): it slides in any direction, lifts off and falls.
+
+- ``rotation=False`` (the default): the cup keeps its orientation in E and stands on one small
+  sphere under its centre of mass, the point contact of the paper's cup model. It cannot tip or
+  spin; with the scenario's squat cups (radius / half-height = 1.5 > mu) a free cup slides long
+  before it could tip.
+- ``rotation=True``: a spherical joint adds the three rotations, and the cup stands on a ring of
+  three spheres, so it can also tip and spin. Its contacts then cost about 2.5 times the step.
 
 Why not a loose body in world coordinates: with a 400 us step, a sticking cup then creeps. The
 solver holds the contact's relative velocity at zero, but a free body moves on a straight line
 within a step while the tray point moves on an arc, and nothing corrects that offset of
 a dt^2 / 2 per step. On the paper's plan (joint 1 at 3.9 rad/s, the tray 1.5-1.9 m out) it added
-up to 1.5-1.8 mm per cup; a joint chain from the tray keeps the cup's offset in E as the
-integrated state, so a sticking cup stays put (0.02-0.07 mm on the same plan) and sliding, tipping
-or falling off the tray still happen as they would.
+up to 1.5-1.8 mm per cup. The joints keep the cup's offset in E as the integrated state, so a
+sticking cup stays put (0.02-0.07 mm on the same plan).
 """
 from __future__ import annotations
 
@@ -34,47 +40,59 @@ def slide_joint_name(index: int, axis: str) -> str:
     return f"cup{index}_{axis}"
 
 
-def with_cups(robot_urdf: str, cups: CupSpec, foot_radius_m: float, parent: str = "tray") -> str:
+def with_cups(robot_urdf: str, cups: CupSpec, foot_radius_m: float, rotation: bool = False,
+              parent: str = "tray") -> str:
     """The robot's URDF text with each cup of ``cups`` appended under the link ``parent``."""
     if "</robot>" not in robot_urdf:
         raise ValueError("the robot URDF has no closing </robot> tag")
-    chains = "\n".join(_cup_chain(i, pos, cups, foot_radius_m, parent)
+    chains = "\n".join(_cup_chain(i, pos, cups, foot_radius_m, rotation, parent)
                        for i, pos in enumerate(np.asarray(cups.positions_m, float)))
     return robot_urdf.replace("</robot>", chains + "\n</robot>")
 
 
-def _cup_chain(index: int, pos_E, cups: CupSpec, foot_radius_m: float, parent: str) -> str:
+def _cup_chain(index: int, pos_E, cups: CupSpec, foot_radius_m: float, rotation: bool, parent: str) -> str:
+    cup = cup_link_name(index)
     parts = []
     for k, axis in enumerate(SLIDE_AXES):
-        child = slide_joint_name(index, axis)
+        last = k == len(SLIDE_AXES) - 1
+        child = cup if last and not rotation else slide_joint_name(index, axis)
         origin = _xyz(pos_E) if k == 0 else "0 0 0"
         direction = " ".join("1" if a == axis else "0" for a in SLIDE_AXES)
-        parts.append(_massless_link(child))
+        if child != cup:
+            parts.append(_massless_link(child))
         # lower > upper: PyBullet then enforces no limit
-        parts.append(f'<joint name="{child}" type="prismatic"><parent link="{parent}"/><child link="{child}"/>'
-                     f'<origin xyz="{origin}"/><axis xyz="{direction}"/>'
+        parts.append(f'<joint name="{slide_joint_name(index, axis)}" type="prismatic"><parent link="{parent}"/>'
+                     f'<child link="{child}"/><origin xyz="{origin}"/><axis xyz="{direction}"/>'
                      f'<limit lower="1" upper="-1" effort="0" velocity="1000"/></joint>')
         parent = child
-    parts.append(_cup_link(index, cups, foot_radius_m))
-    parts.append(f'<joint name="{cup_link_name(index)}_rotation" type="spherical"><parent link="{parent}"/>'
-                 f'<child link="{cup_link_name(index)}"/><axis xyz="0 0 1"/></joint>')
+    parts.append(_cup_link(index, cups, _feet(cups, foot_radius_m, rotation), foot_radius_m))
+    if rotation:
+        parts.append(f'<joint name="{cup}_rotation" type="spherical"><parent link="{parent}"/>'
+                     f'<child link="{cup}"/><axis xyz="0 0 1"/></joint>')
     return "\n".join(parts)
 
 
-def _cup_link(index: int, cups: CupSpec, foot_radius_m: float) -> str:
-    """A uniform solid cylinder standing on a foot ring of three small spheres on its rim. Three
-    point contacts carry the same Coulomb cone as a flat base (the slip condition of eq. 17 does
-    not depend on the contact area) at three quarters of the solver cost of a cylinder's four."""
+def _feet(cups: CupSpec, foot_radius_m: float, rotation: bool) -> list[list[float]]:
+    """Foot sphere centres in the cup frame: one under the centre of mass, or a ring of three on
+    the rim. Three point contacts carry the same Coulomb cone as a flat base (the slip condition
+    of eq. 17 does not depend on the contact area) at three quarters of a cylinder's four."""
+    r, z = cups.radius_m - foot_radius_m, -cups.height_m / 2 + foot_radius_m
+    if not rotation:
+        return [[0.0, 0.0, z]]
+    return [[r * np.cos(a), r * np.sin(a), z] for a in 2.0 * np.pi * np.arange(3) / 3.0]
+
+
+def _cup_link(index: int, cups: CupSpec, feet, foot_radius_m: float) -> str:
+    """A uniform solid cylinder (its visual) standing on its foot spheres (its collision)."""
     r, h, m = cups.radius_m, cups.height_m, cups.mass_kg
     i_xx, i_zz = m * (3 * r**2 + h**2) / 12.0, m * r**2 / 2.0
-    feet = "".join(
-        f'<collision><origin xyz="{_xyz([(r - foot_radius_m) * np.cos(a), (r - foot_radius_m) * np.sin(a), -h / 2 + foot_radius_m])}"/>'
-        f'<geometry><sphere radius="{foot_radius_m!r}"/></geometry></collision>'
-        for a in 2.0 * np.pi * np.arange(3) / 3.0)
+    collisions = "".join(f'<collision><origin xyz="{_xyz(f)}"/><geometry><sphere radius="{foot_radius_m!r}"/>'
+                         f'</geometry></collision>' for f in feet)
     return (f'<link name="{cup_link_name(index)}"><inertial><mass value="{m!r}"/>'
             f'<inertia ixx="{i_xx!r}" iyy="{i_xx!r}" izz="{i_zz!r}" ixy="0" ixz="0" iyz="0"/></inertial>'
             f'<visual><geometry><cylinder radius="{r!r}" length="{h!r}"/></geometry>'
-            f'<material name="{cup_link_name(index)}"><color rgba="{CUP_RGBA}"/></material></visual>{feet}</link>')
+            f'<material name="{cup_link_name(index)}"><color rgba="{CUP_RGBA}"/></material></visual>'
+            f'{collisions}</link>')
 
 
 def _massless_link(name: str) -> str:

@@ -4,7 +4,7 @@ One ``BulletClient`` per plant, never the default client. The only dynamics are 
 (inertias from the file, PyBullet's link and joint damping off) plus the scenario's joint
 friction, and the cups rest on the tray with isotropic Coulomb friction mu (eq. 17).
 
-The cups are links of the robot's multibody, each hung from the tray by a free 6-DOF joint chain
+The cups are links of the robot's multibody, each hung from the tray by free, undriven joints
 (``cup_links``): PyBullet then integrates their offsets in E, and a sticking cup does not creep as
 a loose world body does at 400 us. Their only hold is the contact with the tray.
 
@@ -58,12 +58,15 @@ class PlantConfig:
         with_cups: place the scenario's cups on the tray.
         noise: measurement noise, or None for exact readouts.
         solver_iterations: PyBullet's constraint-solver iterations per step.
+        cup_rotation: let the cups tip and spin too (``cup_links``; the step then costs about
+            2.5 times as much).
     """
 
     gui: bool = False
     with_cups: bool = True
     noise: MeasurementNoise | None = None
     solver_iterations: int = 50
+    cup_rotation: bool = False
 
 
 @dataclass
@@ -129,7 +132,8 @@ class Plant:
         flags = pb.URDF_USE_INERTIA_FROM_FILE
         if not self.config.with_cups:
             return self.client.loadURDF(str(self.scenario.urdf), useFixedBase=True, flags=flags)
-        text = cup_links.with_cups(Path(self.scenario.urdf).read_text(), self.scenario.cups, CUP_FOOT_RADIUS_M)
+        text = cup_links.with_cups(Path(self.scenario.urdf).read_text(), self.scenario.cups, CUP_FOOT_RADIUS_M,
+                                   rotation=self.config.cup_rotation)
         flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         with tempfile.TemporaryDirectory(prefix="waiter_plant_") as tmp:
             urdf = Path(tmp) / "robot_with_cups.urdf"
@@ -139,7 +143,7 @@ class Plant:
     def _find_cups(self) -> CupBodies:
         n = self.scenario.cups.count
         links = [self._link_index(cup_links.cup_link_name(i)) for i in range(n)]
-        slides = [[self._link_index(cup_links.slide_joint_name(i, a)) for a in cup_links.SLIDE_AXES]
+        slides = [[self._joint_index(cup_links.slide_joint_name(i, a)) for a in cup_links.SLIDE_AXES]
                   for i in range(n)]
         return CupBodies(links, np.array(slides, int).reshape(n, 3), np.array(self.scenario.cups.positions_m, float))
 
@@ -158,12 +162,13 @@ class Plant:
         c.changeDynamics(self.robot_id, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING)
 
     def _free_cup_joints(self) -> None:
-        """Switch off PyBullet's default motors on the cups' joints: nothing but contact holds a cup."""
+        """Switch off PyBullet's default motors on the cups' joints (the spherical joints' hold
+        the cups upright otherwise): nothing but contact holds a cup."""
         c = self.client
         slides = self.cups.slide_joints.ravel().tolist()
         if slides:
             c.setJointMotorControlArray(self.robot_id, slides, pb.VELOCITY_CONTROL, forces=[0.0] * len(slides))
-        for link in self.cups.links:
+        for link in self.cups.links if self.config.cup_rotation else []:
             c.setJointMotorControlMultiDof(self.robot_id, link, pb.POSITION_CONTROL, targetPosition=[0, 0, 0, 1],
                                            positionGain=0.0, velocityGain=0.0, force=[0.0, 0.0, 0.0])
 
@@ -175,10 +180,16 @@ class Plant:
                 raise RuntimeError(f"PyBullet kept lateral friction {info[1]} on link {link}, not {want}")
 
     def _link_index(self, name: str) -> int:
+        return self._info_index(12, name, "link")
+
+    def _joint_index(self, name: str) -> int:
+        return self._info_index(1, name, "joint")
+
+    def _info_index(self, field: int, name: str, kind: str) -> int:
         for j in range(self.client.getNumJoints(self.robot_id)):
-            if self.client.getJointInfo(self.robot_id, j)[12].decode() == name:
+            if self.client.getJointInfo(self.robot_id, j)[field].decode() == name:
                 return j
-        raise ValueError(f"the URDF has no link {name!r}")
+        raise ValueError(f"the URDF has no {kind} {name!r}")
 
     # --- state --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, q0=None) -> None:
