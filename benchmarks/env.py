@@ -1,8 +1,10 @@
 """WaiterEnv speed: env steps per second in both action modes, and the env's overhead.
 
 ``overhead`` = the env's wall time per step (jerk mode) / bare ``Plant.step`` for the same
-simulated time (25 plant steps of 400 us, a constant torque, no control, no readouts), the median
-over chunks measured alternately so that load from other processes hits both alike. Also given:
+simulated time and the same motion (the env's 25 plant steps of 400 us, their torques replayed
+open loop from the same start: no control, no IK, no readouts), the median over chunks measured
+alternately so that load from other processes hits both alike. The motion matters: PyBullet's
+solver stops early on a still arm, so a held arm would be a cheaper baseline than a moving one. Also given:
 the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py).
 Prints one JSON object as its last line. Target (issue 5): overhead <= 1.25.
 """
@@ -31,33 +33,46 @@ def forward_and_back(n: int) -> np.ndarray:
     return a
 
 
-def interleaved(env: WaiterEnv, bare: Plant, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Wall times per env step, and of as many bare ``Plant.step`` calls (and raw PyBullet steps)
-    right after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio."""
+def interleaved(env: WaiterEnv, torques: list, bare: Plant, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wall times per env step, and of replaying its plant torques (``torques``, filled by
+    ``record_plant_torques``) on ``bare`` through ``Plant.step``, then as raw PyBullet steps, right
+    after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio."""
     env.reset(seed=0)
-    hold = env.model.gravity_torque(bare.q)
-    cid, forces = bare.client._client, hold.tolist()
+    bare.reset(q0=env.backend.plant.q)
+    cid = bare.client._client
     t_env, t_bare, t_raw = [], [], []
     for a in actions:
+        torques.clear()
         start = time.perf_counter()
         *_, term, _, _ = env.step(a)
         t_env.append(time.perf_counter() - start)
-        if term:
-            env.reset()
-        if bare.steps > 1000:  # the arm sags under a constant torque: start again at rest
-            bare.reset()
         start = time.perf_counter()
-        for _ in range(env.n_inner):
-            bare.step(hold)
+        for tau in torques:
+            bare.step(tau)
         t_bare.append(time.perf_counter() - start)
         start = time.perf_counter()
-        for _ in range(env.n_inner):
-            pb.setJointMotorControlArray(bare.robot_id, bare.joints, pb.TORQUE_CONTROL, forces=forces,
+        for tau in torques:
+            pb.setJointMotorControlArray(bare.robot_id, bare.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
                                          physicsClientId=cid)
             pb.stepSimulation(physicsClientId=cid)
         t_raw.append(time.perf_counter() - start)
-        bare.steps += env.n_inner
+        if term:
+            env.reset()
+            bare.reset(q0=env.backend.plant.q)
     return np.array(t_env), np.array(t_bare), np.array(t_raw)
+
+
+def record_plant_torques(env: WaiterEnv) -> list[np.ndarray]:
+    """Make the env's plant keep each step's torque command (the list fills as it steps)."""
+    plant, torques = env.backend.plant, []
+    step = plant.step
+
+    def recording_step(tau_cmd_nm) -> None:
+        torques.append(np.array(tau_cmd_nm, float))
+        step(tau_cmd_nm)
+
+    plant.step = recording_step
+    return torques
 
 
 def main() -> None:
@@ -65,13 +80,13 @@ def main() -> None:
     jerk = WaiterEnv(scenario, "jerk")
     torque = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset="gravity"))
     bare = Plant(scenario)
-    runs = {"jerk": (jerk, forward_and_back(ENV_STEPS)), "torque": (torque, np.zeros((ENV_STEPS, 6), np.float32))}
+    runs = {"jerk": (jerk, record_plant_torques(jerk), forward_and_back(ENV_STEPS)),
+            "torque": (torque, record_plant_torques(torque), np.zeros((ENV_STEPS, 6), np.float32))}
     times = {mode: [] for mode in runs}
     try:
         for _ in tqdm(range(REPEATS), desc="env benchmark"):
-            for mode, (env, actions) in runs.items():
-                bare.reset()
-                times[mode].append(interleaved(env, bare, actions))
+            for mode, (env, torques, actions) in runs.items():
+                times[mode].append(interleaved(env, torques, bare, actions))
     finally:
         jerk.close()
         torque.close()
