@@ -111,8 +111,8 @@ class HilRig:
         self.load = check_bus_load(bus_load(cyclic_frame_bytes(len(NODE_IDS)), cycle, config.bus.timing,
                                             heartbeats=len(NODE_IDS),
                                             heartbeat_period_s=config.settings.heartbeat_ms * 1e-3))
-        self._wall0 = time.time()
-        self.faults = FrameFaults(config.faults, self.now_s, cycle) if config.faults.frames else None
+        # fault windows are run-relative, like the drive and bus-off faults: plant time in both modes
+        self.faults = FrameFaults(config.faults, self.plant_time_s, cycle) if config.faults.frames else None
         self.link = Link(config.bus, self.now_s, self.faults)
         model = scenario.robot_model(friction=False)
         ods = ods if ods is not None else object_dictionaries(NODE_IDS)
@@ -134,6 +134,10 @@ class HilRig:
         """The frames' clock: plant time in lock-step, wall time (s since the epoch) when paced."""
         if self.config.paced:
             return time.time()
+        return self.plant_time_s()
+
+    def plant_time_s(self) -> float:
+        """Simulated time since the rig's start, s."""
         return self.plant.steps * self.dt_s
 
     # --- phases -------------------------------------------------------------------------------
@@ -185,7 +189,7 @@ class HilRig:
             tr.cup_slip_m.append(self.plant.cup_slip_m())
 
     def _inject_due(self) -> None:
-        now = self.plant.steps * self.dt_s
+        now = self.plant_time_s()
         for node, at in list(self._drive_faults):
             if now >= at - 1e-9:
                 self.station.by_id[node].inject_fault()

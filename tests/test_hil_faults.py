@@ -45,6 +45,15 @@ def test_one_dropped_rpdo_is_bridged_by_extrapolation(scenario, plan, clean):
     rig.close()
 
 
+def test_fault_windows_apply_in_paced_mode_too(scenario, plan):
+    """Fault windows are run-relative in paced mode as in lock-step: drive 2 misses its RPDO."""
+    rig = make_rig(scenario, plan.q[0], HilConfig(faults=parse_fault_specs(["drop:0x302:0.1-0.1"], 0),
+                                                  settle_s=0.06, paced=True))
+    rig.run_plan(plan)
+    assert drive(rig, 2).counters.missed_cycles >= 1
+    rig.close()
+
+
 def test_rpdos_missing_for_three_cycles_quick_stop_with_emcy_8250(scenario, plan):
     rig = run(scenario, plan, ["drop:0x303,0x403:0.1-0.106"])
     d = drive(rig, 3)
