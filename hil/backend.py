@@ -139,10 +139,7 @@ class HilBackend:
     def state(self) -> BackendState:
         plant = self.plant
         q = plant.measured_q()
-        if self.n_cups:
-            pos, slip, fell = plant.cup_positions_E(), plant.cup_slip_m(), plant.cup_fell()
-        else:
-            pos, slip, fell = np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+        pos, slip, fell = plant.cup_readouts()
         return BackendState(plant.t_s, q, plant.qd, plant.tau_applied_nm.copy(), pos, slip, fell,
                             self.saturated_steps)
 

@@ -96,12 +96,7 @@ class SimBackend:
     def state(self) -> BackendState:
         plant = self.plant
         q, qd = self._measured()
-        if self.n_cups:
-            pos = plant.cup_positions_E()
-            slip = np.linalg.norm(pos - plant._cups_start_E, axis=1)
-            fell = (pos[:, 2] < 0.0) | (np.abs(pos[:, 2] - plant._cups_start_E[:, 2]) > plant.scenario.cups.height_m)
-        else:
-            pos, slip, fell = np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+        pos, slip, fell = plant.cup_readouts()
         return BackendState(plant.t_s, q.copy(), qd.copy(), plant.tau_applied_nm.copy(), pos, slip, fell,
                             self.saturated_steps)
 

@@ -197,8 +197,7 @@ def with_cup_payload(model: RobotModel, cups) -> RobotModel:
     mass, radius and height at the model's cup points): while they stick they load the tray as
     a rigid payload. Added to the standard parameters, linear like eq. (1), so it works for
     identified parameter vectors that are not physically consistent, too."""
-    r, h, m = cups.radius_m, cups.height_m, cups.mass_kg
-    inertia = np.diag([m * (3 * r * r + h * h) / 12.0] * 2 + [m * r * r / 2.0])
+    m, inertia = cups.mass_kg, np.diag(cups.inertia_diag_kg_m2)
     pi = model.standard_parameters()
     last = model.model.njoints - 1
     for f in model.cup_frames:

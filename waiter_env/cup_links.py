@@ -85,7 +85,7 @@ def _feet(cups: CupSpec, foot_radius_m: float, rotation: bool) -> list[list[floa
 def _cup_link(index: int, cups: CupSpec, feet, foot_radius_m: float) -> str:
     """A uniform solid cylinder (its visual) standing on its foot spheres (its collision)."""
     r, h, m = cups.radius_m, cups.height_m, cups.mass_kg
-    i_xx, i_zz = m * (3 * r**2 + h**2) / 12.0, m * r**2 / 2.0
+    i_xx, _, i_zz = (float(i) for i in cups.inertia_diag_kg_m2)
     collisions = "".join(f'<collision><origin xyz="{_xyz(f)}"/><geometry><sphere radius="{foot_radius_m!r}"/>'
                          f'</geometry></collision>' for f in feet)
     return (f'<link name="{cup_link_name(index)}"><inertial><mass value="{m!r}"/>'

@@ -208,7 +208,6 @@ class Plant:
         self.steps = 0
         self.tau_applied_nm = np.zeros(6)
         self._read_joints()
-        self._cups_start_E = self.cups.start_E.copy()
 
     def _set_joints(self, q: np.ndarray, qd: np.ndarray) -> None:
         for j in self.joints:
@@ -291,12 +290,19 @@ class Plant:
 
     def cup_slip_m(self) -> np.ndarray:
         """Each cup's displacement in E since reset, (n_cups,) m."""
-        return np.linalg.norm(self.cup_positions_E() - self._cups_start_E, axis=1)
+        return self.cup_readouts()[1]
 
     def cup_fell(self) -> np.ndarray:
         """(n_cups,) bool: the cup is no longer on the tray (off its footprint or below its top)."""
-        pos = self.cup_positions_E()
-        return (pos[:, 2] < 0.0) | (np.abs(pos[:, 2] - self._cups_start_E[:, 2]) > self.scenario.cups.height_m)
+        return self.cup_readouts()[2]
+
+    def cup_readouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """From one read of the cups' joints: positions in E (n_cups, 3) m, displacements since
+        reset (n_cups,) m and fallen flags (n_cups,) bool."""
+        offset = self._cup_slides()[0]
+        pos = self.cups.start_E + offset
+        fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
+        return pos, np.linalg.norm(offset, axis=1), fell
 
     def render(self, width: int = 480, height: int = 360) -> np.ndarray:
         """An RGB image (height, width, 3) uint8 from TinyRenderer (works headless)."""

@@ -60,6 +60,12 @@ class CupSpec:
     def count(self) -> int:
         return len(self.positions_m)
 
+    @property
+    def inertia_diag_kg_m2(self) -> np.ndarray:
+        """(3,) principal inertias of a cup, a uniform solid cylinder, about its centre of mass."""
+        r, h, m = self.radius_m, self.height_m, self.mass_kg
+        return np.array([m * (3 * r**2 + h**2) / 12.0] * 2 + [m * r**2 / 2.0])
+
 
 @dataclass(frozen=True)
 class Limits:
