@@ -48,6 +48,10 @@ class ConditionObjective:
         _, lam, _ = self._eig(x)
         return float(lam[-1] / lam[0]) if lam[0] > 0 else np.inf
 
+    def log_cond(self, x) -> float:
+        """log cond of the information matrix, the value of ``value_and_grad`` without its gradient."""
+        return float(np.log(self.information_cond(x)))
+
     def value_and_grad(self, x) -> tuple[float, np.ndarray]:
         """log cond of the information matrix and its gradient: d lambda = 2 sigma u^T dA v."""
         states = self._states(x)

@@ -196,7 +196,7 @@ def optimize_excitation(model: RobotModel, base: BaseParameters, clearance: Clea
                                    config.n_objective)
     cons = ExcitationConstraints(model, clearance, limits, config, config.grid_margin)
     x0 = start.coefficients.ravel()
-    best = {"x": x0, "f": objective.value_and_grad(x0)[0]}
+    best = {"x": x0, "f": objective.log_cond(x0)}
     problem = _Epigraph(objective, cons, x0.size, config.n_low_eigen, config.n_high_eigen)
     bounds = coefficient_bounds(limits, config) + [(None, None)] * 2
     bar = tqdm(total=config.max_iter, desc="excitation (SLSQP)", unit="it", disable=not progress)
@@ -204,7 +204,7 @@ def optimize_excitation(model: RobotModel, base: BaseParameters, clearance: Clea
 
     def callback(zk, final: bool = False):
         xk = zk[:x0.size]
-        f = objective.value_and_grad(xk)[0]
+        f = objective.log_cond(xk)
         feasible = cons.inequality(xk).min() >= -1e-9 and np.abs(cons.equality(xk)).max() < 1e-9
         if feasible and f < best["f"]:
             best.update(x=xk.copy(), f=f)
