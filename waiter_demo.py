@@ -110,14 +110,12 @@ def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> N
 
     from planners.policies import PlannedTrajectoryPolicy
     from waiter_env.env import EnvConfig, WaiterEnv
-    from waiter_env.scenario import Scenario
     from waiter_env.trajectory import Trajectory
 
     plan = Trajectory.load(plan_path)
     config = EnvConfig(render_size=s.gif_size, feedforward="identified", identified_path=str(identified))
-    scenario = Scenario.from_dict(plan.meta["scenario"], "plan sidecar") if "scenario" in plan.meta else None
-    env = WaiterEnv(scenario, render_mode="rgb_array", config=config)
-    policy = PlannedTrajectoryPolicy(plan, env.control_dt_s)
+    env = WaiterEnv(plan.scenario(), render_mode="rgb_array", config=config)
+    policy = PlannedTrajectoryPolicy(plan, env.control_dt_s, scenario=env.scenario)
     frames = []
     try:
         obs, _ = env.reset(seed=0, options=policy.reset_options())

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from waiter_env.errors import UnreachableError, WaiterError
 from waiter_env.model import RobotModel
 from waiter_env.scenario import Scenario
-from waiter_env.trajectory import Trajectory, joint_trajectory, sample_chain
+from waiter_env.trajectory import Trajectory, dense_grid, joint_trajectory, sample_chain
 
 from .ocp_check import check_trajectory, node_times
 from .ocp_nlp import U_DIM, X_DIM, NodeModel, Transcription
@@ -257,7 +257,7 @@ class WaiterOcp:
         X[4:, 0] = X[4:, -1] = 0.0
         X[0, -1] = 1.0
         U = np.diff(X[8:12], axis=1) / (T / n)
-        lim = self.margin * np.array([self.scenario.limits.s_ddd_max_1_s3] + [self.scenario.limits.wrist_jerk_max_rad_s3] * 3)
+        lim = self.margin * self.scenario.limits.chain_jerk_max
         U = np.clip(U, -lim[:, None], lim[:, None])
         return self.nlp.pack(T, X, U)
 
@@ -332,9 +332,7 @@ class WaiterOcp:
         """t, q, qd, qdd, x on the dense grid for the last solution (either mode)."""
         t_nodes, x_nodes, u = self.unpack(self.last["w"])
         dt = self.scenario.plant.dt_s
-        t = np.arange(int(np.floor(t_nodes[-1] / dt + 1e-9)) + 1) * dt
-        if t[-1] < t_nodes[-1] - 1e-12:
-            t = np.append(t, t_nodes[-1])
+        t = dense_grid(t_nodes[-1], dt)
         x = sample_chain(t_nodes, x_nodes, u, t)
         if self.options.tilt:
             q, qd, qdd = joint_trajectory(self.model, self.path, x)
@@ -420,8 +418,7 @@ def level_tray_ocp(scenario, model, options: OcpOptions, baseline: LevelTrayPlan
 def baseline_check(scenario: Scenario, model: RobotModel, baseline: LevelTrayPlan) -> dict:
     """Dense-grid constraint ratios of the TOPP-RA level-tray motion (no jerk: TOPP-RA has none)."""
     dt = scenario.plant.dt_s
-    t = np.append(np.arange(int(np.floor(baseline.t_e / dt)) + 1) * dt, baseline.t_e)
-    t = np.unique(t)
+    t = dense_grid(baseline.t_e, dt)
     s, sd, sdd = baseline.sample(t)
     q, qd, qdd = baseline.joint_trajectory(t)
     x = np.zeros((len(t), X_DIM))

@@ -69,7 +69,7 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
              "non_slip_per_cup": r_cup.max(0).tolist(),
              "joint_position": float(_position_ratio(model, q))}
     if u is not None:
-        u_lim = margin * np.array([lim.s_ddd_max_1_s3] + [lim.wrist_jerk_max_rad_s3] * 3)
+        u_lim = margin * lim.chain_jerk_max
         ratio["jerk"] = float((np.abs(u) / u_lim).max())
     families = ("joint_velocity", "torque", "non_slip", "acceleration", "jerk")
     worst = max(ratio[k] for k in families if k in ratio)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from waiter_env.scenario import Scenario, load_scenario
+from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
 PATH, WRIST, TIME = slice(0, 3), slice(3, 12), -1  # blocks of WaiterEnv's observation
@@ -34,9 +34,9 @@ class PlannedTrajectoryPolicy:
         self.trajectory = trajectory
         self.control_dt_s = float(control_dt_s)
         self.horizon_steps = int(horizon_steps)
-        scenario = scenario or _plan_scenario(trajectory)
+        scenario = scenario or trajectory.scenario()
         lim = scenario.limits
-        self.jerk_max = np.array([lim.s_ddd_max_1_s3] + [lim.wrist_jerk_max_rad_s3] * 3)
+        self.jerk_max = lim.chain_jerk_max
         self._gain = _deadbeat_gain(self.control_dt_s, self.horizon_steps)
 
     def plan_state(self, t_s: float) -> np.ndarray:
@@ -74,7 +74,3 @@ def _deadbeat_gain(h: float, n: int) -> np.ndarray:
     C = np.column_stack([np.linalg.matrix_power(A, n - 1 - i) @ B for i in range(n)])  # (3, n)
     return np.linalg.pinv(C)[0]
 
-
-def _plan_scenario(trajectory: Trajectory) -> Scenario:
-    raw = trajectory.meta.get("scenario")
-    return Scenario.from_dict(raw, "plan sidecar") if isinstance(raw, dict) else load_scenario()

@@ -152,8 +152,8 @@ class WaiterEnv(gym.Env):
 
     def _set_limits(self) -> None:
         lim = self.scenario.limits
-        self.jerk_max = np.array([lim.s_ddd_max_1_s3] + [lim.wrist_jerk_max_rad_s3] * 3)
-        self.acc_max = np.array([lim.s_dd_max_1_s2] + [lim.wrist_qdd_max_rad_s2] * 3)
+        self.jerk_max = lim.chain_jerk_max
+        self.acc_max = lim.chain_acc_max
         self.tau_max_nm = np.array(lim.tau_max_nm, float)
         self.qd_max_rad_s = np.array(lim.qd_max_rad_s, float)
         self.q_min_rad, self.q_max_rad = self.model.q_min_rad, self.model.q_max_rad

@@ -17,10 +17,7 @@ from .trajectory import Trajectory
 
 def plan_scenario(plan: Trajectory, override: str | None) -> Scenario:
     """The scenario to run in: --scenario, else the plan's sidecar, else the paper's."""
-    if override is not None:
-        return load_scenario(override)
-    raw = plan.meta.get("scenario")
-    return Scenario.from_dict(raw, "plan sidecar") if isinstance(raw, dict) else load_scenario()
+    return load_scenario(override) if override is not None else plan.scenario()
 
 
 def run_one(plan: Trajectory, scenario: Scenario, kind: str, args, out: Path) -> dict:

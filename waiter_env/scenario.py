@@ -77,6 +77,16 @@ class Limits:
     s_ddd_max_1_s3: float = field(default=1000.0, metadata=_spec(()))
     margin: float = field(default=0.9, metadata=_spec(()))
 
+    @property
+    def chain_acc_max(self) -> np.ndarray:
+        """(4,) acceleration bounds of p = (s, q4, q5, q6): 1/s^2, then rad/s^2."""
+        return np.array([self.s_dd_max_1_s2] + [self.wrist_qdd_max_rad_s2] * 3)
+
+    @property
+    def chain_jerk_max(self) -> np.ndarray:
+        """(4,) jerk bounds of p = (s, q4, q5, q6), the planner's input u: 1/s^3, then rad/s^3."""
+        return np.array([self.s_ddd_max_1_s3] + [self.wrist_jerk_max_rad_s3] * 3)
+
 
 @dataclass(frozen=True)
 class FrictionSpec:

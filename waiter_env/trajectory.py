@@ -34,6 +34,12 @@ def propagate(x: np.ndarray, u: np.ndarray, dt_s) -> np.ndarray:
                            pdd + u * dt], axis=-1)
 
 
+def dense_grid(t_end_s: float, dt_s: float) -> np.ndarray:
+    """Times 0, dt, 2 dt, ... up to t_end, with t_end itself appended when it falls between, s."""
+    t = np.arange(int(np.floor(t_end_s / dt_s + 1e-9)) + 1) * dt_s
+    return t if t[-1] >= t_end_s - 1e-12 else np.append(t, t_end_s)
+
+
 def sample_chain(t_nodes: np.ndarray, x_nodes: np.ndarray, u: np.ndarray, t: np.ndarray) -> np.ndarray:
     """States (m, 12) at the times t, each from its interval's start node and jerk (exact)."""
     k = np.clip(np.searchsorted(t_nodes, t, side="right") - 1, 0, len(u) - 1)
@@ -96,10 +102,7 @@ class Trajectory:
                    meta: dict | None = None) -> "Trajectory":
         """Sample the chain on a dt_s grid from 0 to t_e and add q, qd, qdd and tau_ff (eq. 11)."""
         t_nodes, x_nodes, u = (np.asarray(a, float) for a in (t_nodes, x_nodes, u))
-        m = int(np.floor(t_nodes[-1] / dt_s + 1e-9)) + 1
-        t = np.arange(m) * dt_s
-        if t[-1] < t_nodes[-1] - 1e-12:
-            t = np.append(t, t_nodes[-1])
+        t = dense_grid(t_nodes[-1], dt_s)
         x = sample_chain(t_nodes, x_nodes, u, t)
         q, qd, qdd = joint_trajectory(model, path, x)
         tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
@@ -108,6 +111,12 @@ class Trajectory:
     def states(self) -> np.ndarray:
         """Chain states (m, 12) on the dense grid t."""
         return sample_chain(self.t_nodes, self.x_nodes, self.u, self.t)
+
+    def scenario(self):
+        """The scenario the plan was made for: its sidecar's, else the paper's."""
+        from .scenario import Scenario, load_scenario  # scenario imports the model, as we do
+        raw = self.meta.get("scenario")
+        return Scenario.from_dict(raw, "plan sidecar") if isinstance(raw, dict) else load_scenario()
 
     def save(self, path: str | Path) -> None:
         """Write ``path`` (.npz) and its ``.json`` sidecar, atomically; the json goes last."""
