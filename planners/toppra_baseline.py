@@ -183,7 +183,7 @@ def plan_level_tray(scenario: Scenario, model: RobotModel | None = None, n_grid:
         code = solver.problem_data.return_code
         if sd_new is None or not np.all(np.isfinite(sd_new)):
             raise BaselineError(f"TOPP-RA found no level-tray parameterization: return code {code}")
-        sd = np.sqrt(np.maximum(sd_new, 0.0) ** 2)
+        sd = np.maximum(sd_new, 0.0)
         t_e = LevelTrayPlan(grid, sd, path, 0.0, iterations).t_e
         if abs(t_e - t_prev) < 1e-5 * t_e:
             break

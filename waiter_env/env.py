@@ -47,13 +47,13 @@ from .env_reward import (RewardConfig, StepOutcome, TerminationConfig, failure_r
                          reward)
 from .errors import UnreachableError, WaiterError
 from .plant import default_start
+from . import MAX_EPISODE_STEPS  # noqa: F401 (planners.rl reads it here)
 from .protocols import make_backend
 from .scenario import Scenario, load_scenario
 from .trajectory import propagate
 from .wrist_ik import wrist_position
 
 ACTION_MODES = ("jerk", "torque")
-MAX_EPISODE_STEPS = 400
 STICK_RATIO_CAP = 1e3
 
 

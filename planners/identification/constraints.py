@@ -124,10 +124,6 @@ class ExcitationConstraints:
     def equality(self, x) -> np.ndarray:
         return self.E @ x
 
-    def for_slsqp(self) -> list[dict]:
-        return [{"type": "ineq", "fun": self.inequality, "jac": self.inequality_jac},
-                {"type": "eq", "fun": self.equality, "jac": lambda x: self.E}]
-
 
 def coefficient_bounds(limits: ExcitationLimits, config: ExcitationConfig) -> list[tuple[float, float]]:
     """Box bounds that keep SLSQP's steps sane: q0 within the joint range, and each a_l, b_l
