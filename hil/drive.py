@@ -189,9 +189,7 @@ class DriveEmulator:
             self._last_status_sent = None
             self._publish_status()
         elif self.sm.state == cia402.OPERATION_ENABLED:  # leaving OPERATIONAL: the drive stops (CiA 402)
-            self._start_ramp(self.p.qs_decel_rad_s2)
-            self.sm.state = cia402.QUICK_STOP_ACTIVE
-            self._publish_status()
+            self._quick_stop()
 
     def _load_pdo_maps(self) -> None:
         """(Re)read the PDO configuration from the node's own dictionary (as written by SDO)."""
@@ -400,7 +398,11 @@ class DriveEmulator:
             return
         self.error_code, self._error_register = EMCY_RPDO_TIMEOUT, ERR_REG_COMMUNICATION
         self.node.emcy.send(EMCY_RPDO_TIMEOUT, ERR_REG_COMMUNICATION)
-        self.sm.state = cia402.QUICK_STOP_ACTIVE  # the drive's own quick stop (as transition 11)
+        self._quick_stop()
+
+    def _quick_stop(self) -> None:
+        """The drive's own quick stop (as transition 11): the 0x605A reaction, recorded."""
+        self.sm.state = cia402.QUICK_STOP_ACTIVE
         self._entered(cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
         self._publish_status()
 

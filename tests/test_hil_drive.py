@@ -113,3 +113,16 @@ def test_csv_mode_follows_the_target_velocity_and_heartbeats_flow(rig):
     assert rig.plant.qd[5] == pytest.approx(0.5, abs=0.01)
     assert abs(rig.plant.qd[4]) < 1e-3  # the CSP axes hold still
     assert np.all(rig.master.heartbeats >= 2)  # 0x1017 = 100 ms: the producers run on the link's clock
+
+
+def test_nmt_stop_quick_stops_an_enabled_drive_and_records_it(rig):
+    """Leaving OPERATIONAL (NMT stop) takes an enabled drive into its quick stop, as an event."""
+    q0 = rig.plant.q
+    tau0 = rig.scenario.robot_model().gravity_torque(q0)
+    rig.master.configure(rig.gains)
+    rig.master.send_setpoints(q0, np.zeros(6), tau0)
+    rig.master.enable()
+    rig.master.nodes[1].nmt.state = "STOPPED"
+    drive = rig.station.by_id[2]
+    assert drive.sm.state == "QUICK STOP ACTIVE"
+    assert "OPERATION ENABLED -> QUICK STOP ACTIVE" in [e.what for e in rig.station.events() if e.node_id == 2]
