@@ -109,23 +109,16 @@ class HilBackend:
         start = len(rig.trace.q)
         for i in range(k):
             if self._phase == 0:
-                self._cycle_start(knot(i + 2 * n))
+                rig.begin_cycle(knot(i + 2 * n))
             rig.inner_steps(1)
             self._phase = (self._phase + 1) % n
+            if self._phase == 0:
+                rig.end_cycle()
         tr = rig.trace
         q, qd, tau = (np.array(a[start:]) for a in (tr.q, tr.qd, tr.tau_nm))
         saturated = np.abs(tau) >= self.plant.tau_max_nm
         self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
         return StepBlock(q, qd, tau, saturated)
-
-    def _cycle_start(self, setpoint) -> None:
-        rig = self.rig
-        rig._inject_due()
-        rig.link.release_delayed()
-        if "master" not in rig.link.bus_off:
-            rig.master.sync()
-            rig.master.send_setpoints(*setpoint)
-        rig._record_cycle()
 
     def _set_mode(self, mode: int) -> None:
         if mode == self._mode:

@@ -155,6 +155,12 @@ class HilRig:
 
     def cycle(self, setpoint, q_ref_block=None) -> None:
         """One bus cycle: SYNC, feedback, the next setpoint (q, qd, tau), then the drives' loops."""
+        self.begin_cycle(setpoint)
+        self.inner_steps(self.steps_per_cycle, q_ref_block)
+        self.end_cycle()
+
+    def begin_cycle(self, setpoint) -> None:
+        """The bus's part of a cycle: due faults, delayed frames, SYNC and the setpoint (or None)."""
         self._inject_due()
         self.link.release_delayed()
         master = self.master
@@ -163,7 +169,9 @@ class HilRig:
             if setpoint is not None:
                 master.send_setpoints(*setpoint)
         self.trace.cycle_t_s.append(self.plant.steps * self.dt_s)
-        self.inner_steps(self.steps_per_cycle, q_ref_block)
+
+    def end_cycle(self) -> None:
+        """Record the cycle's drive states (and, every few cycles, the cups) once its steps ran."""
         self._record_cycle()
 
     def inner_steps(self, n: int, q_ref_block=None) -> None:
