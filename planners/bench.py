@@ -43,6 +43,7 @@ from waiter_env.atomic import atomic_path, write_json
 from waiter_env.control import with_cup_payload
 from waiter_env.env import EnvConfig, WaiterEnv
 from waiter_env.errors import WaiterError
+from waiter_env.model import stick_ratios
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory
 
@@ -228,7 +229,7 @@ def naive_duration(scenario: Scenario, model, level_path, config: BenchConfig, s
         t = np.linspace(0.0, T, 801)
         q, qd, qdd = level_path.joint_motion(*smooth_cruise(T)(t))
         f = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
-        stick = float((np.hypot(f[..., 0], f[..., 1]) / (mu_low * f[..., 2])).max())
+        stick = float(stick_ratios(f, mu_low).max())
         qd_ratio = float((np.abs(qd) / np.asarray(lim.qd_max_rad_s)).max())
         tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
         tau_ratio = float((np.abs(tau) / np.asarray(lim.tau_max_nm)).max())

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from waiter_env.model import RobotModel
+from waiter_env.model import RobotModel, stick_ratios
 from waiter_env.scenario import Scenario
 
 ACTIVE_WITHIN = 0.05
@@ -19,14 +19,6 @@ ACTIVE_WITHIN = 0.05
 def node_times(t_e: float, n: int) -> np.ndarray:
     """Equidistant shooting-node times (n+1,) from 0 to t_e, s."""
     return np.linspace(0.0, float(t_e), n + 1)
-
-
-def cup_ratios(forces: np.ndarray, mu_plan: float) -> np.ndarray:
-    """|f_t| / (mu_plan f_z) for specific forces (..., 3) in E; inf where f_z <= 0 (eq. 18)."""
-    ft = np.hypot(forces[..., 0], forces[..., 1])
-    fz = forces[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(fz > 0, ft / (mu_plan * np.maximum(fz, 1e-300)), np.inf)
 
 
 def cup_motion(model: RobotModel, q, qd, qdd):
@@ -57,7 +49,7 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
     forces = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
     r_qd = np.abs(qd) / (margin * np.asarray(lim.qd_max_rad_s))
     r_tau = np.abs(tau) / (margin * np.asarray(lim.tau_max_nm))
-    r_cup = cup_ratios(forces, margin * mu)
+    r_cup = stick_ratios(forces, margin * mu)
     r_wrist_acc = np.abs(qdd[:, 3:]) / (margin * lim.wrist_qdd_max_rad_s2)
     r_s_acc = np.abs(x[:, 8]) / (margin * lim.s_dd_max_1_s2)
     family = {"joint_velocity": r_qd.max(0), "torque": r_tau.max(0), "non_slip": r_cup.max(0),

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from . import MAX_EPISODE_STEPS  # noqa: F401 (planners.rl reads it here)
 from .backend import display_available
 from .control import CascadedPDGains, FeedForward, feedforward_model
 from .env_path import PathProjector
@@ -46,8 +47,8 @@ from .env_reference import BlockReference
 from .env_reward import (RewardConfig, StepOutcome, TerminationConfig, failure_reason, is_success,
                          reward)
 from .errors import UnreachableError, WaiterError
+from .model import stick_ratios
 from .plant import default_start
-from . import MAX_EPISODE_STEPS  # noqa: F401 (planners.rl reads it here)
 from .protocols import make_backend
 from .scenario import Scenario, load_scenario
 from .trajectory import propagate
@@ -279,9 +280,7 @@ class WaiterEnv(gym.Env):
         ratios["qd"] = np.abs(block.qd).max(axis=0) / self.qd_max_rad_s
         ratios["tau"] = np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm
         f = self.model.cup_specific_forces(q, qd, qdd)
-        fn = self.scenario.cups.mu * f[:, 2]
-        ft = np.hypot(f[:, 0], f[:, 1])
-        ratios["stick"] = np.where(fn > ft / STICK_RATIO_CAP, ft / np.maximum(fn, 1e-300), STICK_RATIO_CAP)
+        ratios["stick"] = np.minimum(stick_ratios(f, self.scenario.cups.mu), STICK_RATIO_CAP)
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups

@@ -219,6 +219,15 @@ class RobotModel:
         return np.array(out).reshape(-1, 3)
 
 
+
+def stick_ratios(forces: np.ndarray, mu: float) -> np.ndarray:
+    """|f_t| / (mu f_z) of specific forces (..., 3) in E, inf where f_z <= 0: a cup sticks while
+    its ratio is <= 1 (eq. 18)."""
+    ft = np.hypot(forces[..., 0], forces[..., 1])
+    fz = forces[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(fz > 0, ft / (mu * np.maximum(fz, 1e-300)), np.inf)
+
 def arm_geometry(model: pin.Model) -> ArmGeometry:
     """Read d1, a2, d4 from the joint placements, checking the arm is wrist-partitioned as assumed."""
     if model.njoints - 1 != N_JOINTS:
