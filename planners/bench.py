@@ -231,7 +231,7 @@ def naive_duration(scenario: Scenario, model, level_path, config: BenchConfig, s
         f = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
         stick = float(stick_ratios(f, mu_low).max())
         qd_ratio = float((np.abs(qd) / np.asarray(lim.qd_max_rad_s)).max())
-        tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
+        tau = model.inverse_dynamics(q, qd, qdd)
         tau_ratio = float((np.abs(tau) / np.asarray(lim.tau_max_nm)).max())
         if stick <= config.naive_stick_ratio and max(qd_ratio, tau_ratio) <= config.naive_limit_ratio:
             return float(T), {"stick_ratio_at_mu_low": stick, "qd_ratio": qd_ratio, "tau_ratio": tau_ratio}

@@ -45,7 +45,7 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
     """
     lim, margin = scenario.limits, scenario.limits.margin
     mu = scenario.cups.mu if mu is None else mu
-    tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
+    tau = model.inverse_dynamics(q, qd, qdd)
     forces = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
     r_qd = np.abs(qd) / (margin * np.asarray(lim.qd_max_rad_s))
     r_tau = np.abs(tau) / (margin * np.asarray(lim.tau_max_nm))

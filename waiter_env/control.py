@@ -167,9 +167,7 @@ class FeedForward:
         q, qd, qdd = (np.atleast_2d(np.asarray(a, float)) for a in (q, qd, qdd))
         if self.model is None:
             return np.zeros_like(q)
-        m, d = self.model.model, self.model.data
-        tau = np.array([pin.rnea(m, d, *k) for k in zip(q, qd, qdd)])
-        return tau + self.model.friction.torque(qd)
+        return self.model.inverse_dynamics(q, qd, qdd)
 
 
 def feedforward_model(nominal: RobotModel, kind: str, identified_path=None, cups=None) -> RobotModel | None:

@@ -160,8 +160,12 @@ class RobotModel:
                         np.asarray(qdd, float)).copy()
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
-        """Motor torques (6,) N m: rnea plus the joint friction."""
-        return self.rigid_body_torque(q, qd, qdd) + self.friction.torque(np.asarray(qd, float))
+        """Motor torques N m, rnea plus the joint friction, for one state (6,) or a batch (k, 6)."""
+        q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
+        if q.ndim == 1:
+            return self.rigid_body_torque(q, qd, qdd) + self.friction.torque(qd)
+        tau = np.array([pin.rnea(self.model, self.data, *k) for k in zip(q, qd, qdd)]).reshape(q.shape)
+        return tau + self.friction.torque(qd)
 
     def gravity_torque(self, q) -> np.ndarray:
         """Torques (6,) N m that hold the arm still at q."""

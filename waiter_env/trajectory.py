@@ -105,7 +105,7 @@ class Trajectory:
         t = dense_grid(t_nodes[-1], dt_s)
         x = sample_chain(t_nodes, x_nodes, u, t)
         q, qd, qdd = joint_trajectory(model, path, x)
-        tau = np.array([model.inverse_dynamics(*k) for k in zip(q, qd, qdd)])
+        tau = model.inverse_dynamics(q, qd, qdd)
         return cls(t_nodes, x_nodes, u, t, q, qd, qdd, tau, dict(meta or {}))
 
     def states(self) -> np.ndarray:

@@ -89,7 +89,7 @@ class ExcitationConstraints:
         key = ("tau", np.asarray(x).tobytes())
         if key not in self._cache:
             q, qd, qdd = self._states(x, self.b_lin)
-            tau = np.array([self.model.inverse_dynamics(*z) for z in zip(q, qd, qdd)])
+            tau = self.model.inverse_dynamics(q, qd, qdd)
             d = self.jac.jacobians(self.pi, q, qd, qdd)
             J = np.einsum("rkij,rkc->kijc", d, np.stack(self.b_lin)).reshape(tau.size, -1)
             self._cache = {k: v for k, v in self._cache.items() if k[0] != "tau"}
@@ -143,7 +143,7 @@ def check_excitation(traj: FourierTrajectory, model: RobotModel, clearance: Clea
     f(q) > 0 (eq. 9; the optimization keeps clearance_min_m on its coarser grid)."""
     t = period_grid(traj.w0_rad_s, n_grid)
     q, qd, qdd = traj.evaluate(t)
-    tau = np.array([model.inverse_dynamics(*z) for z in zip(q, qd, qdd)])
+    tau = model.inverse_dynamics(q, qd, qdd)
     mid, half = (limits.q_max_rad + limits.q_min_rad) / 2, (limits.q_max_rad - limits.q_min_rad) / 2
     stride = max(1, n_grid // 1000)
     f = clearance.distances(q[::stride])
