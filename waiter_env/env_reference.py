@@ -15,10 +15,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .errors import UnreachableError
 from .model import RobotModel
 from .path import WristPath
-from .trajectory import joint_trajectory
+from .trajectory import joint_trajectory, path_out_of_reach
 from .wrist_ik import elbow_cosine, ik_acceleration, ik_position, ik_velocity
 
 MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, acos=math.acos, sqrt=math.sqrt)
@@ -94,8 +93,7 @@ class BlockReference:
         r, rd, rdd = self._path.kinematics(float(x[0]), float(x[4]), float(x[8]))
         geom, cfg = self.model.geometry, self.model.ik_config
         if abs(elbow_cosine(geom, r, MATH_OPS)) > 1.0 or math.hypot(r[0], r[1]) < 1e-9:
-            raise UnreachableError(f"the path leaves the workspace at s = {x[0]:.4f}: wrist centre "
-                                   f"({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f}) m is out of reach")
+            raise path_out_of_reach(float(x[0]), r)
         q = ik_position(geom, r, cfg, MATH_OPS)
         qd = ik_velocity(geom, q, r, rd, cfg, MATH_OPS)
         out = np.array([q, qd, ik_acceleration(geom, q, qd, r, rd, rdd, cfg, MATH_OPS)])

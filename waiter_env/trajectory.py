@@ -54,6 +54,13 @@ def rollout(x0: np.ndarray, u: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
     return np.array(x)
 
 
+def path_out_of_reach(s: float, r) -> UnreachableError:
+    """The error for the path point s whose wrist centre r (3,) m the arm cannot reach (or that
+    lies on the shoulder axis, where q1 is undefined)."""
+    return UnreachableError(f"the path leaves the workspace at s = {s:.4f}: wrist centre "
+                            f"({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f}) m is out of reach")
+
+
 def joint_trajectory(model: RobotModel, path: WristPath, x: np.ndarray):
     """Joint positions, velocities, accelerations (m, 6) for chain states x (m, 12).
 
@@ -63,11 +70,10 @@ def joint_trajectory(model: RobotModel, path: WristPath, x: np.ndarray):
     s, sd, sdd = x[:, 0], x[:, 4], x[:, 8]
     r, rd, rdd = path.kinematics(s, sd, sdd)
     rT, rdT, rddT = r.T, rd.T, rdd.T
-    c3 = elbow_cosine(model.geometry, rT)
-    if np.any(np.abs(c3) > 1.0):
-        i = int(np.argmax(np.abs(c3)))
-        raise UnreachableError(f"the path leaves the workspace at s = {s[i]:.4f}: wrist centre "
-                               f"({r[i, 0]:.3f}, {r[i, 1]:.3f}, {r[i, 2]:.3f}) m is out of reach")
+    out = (np.abs(elbow_cosine(model.geometry, rT)) > 1.0) | (np.hypot(rT[0], rT[1]) < 1e-9)
+    if np.any(out):
+        i = int(np.argmax(out))
+        raise path_out_of_reach(s[i], r[i])
     cfg = model.ik_config
     q123 = ik_position(model.geometry, rT, cfg)
     qd123 = ik_velocity(model.geometry, q123, rT, rdT, cfg)
