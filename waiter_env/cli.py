@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 from pathlib import Path
 
@@ -11,19 +10,16 @@ from tqdm import tqdm
 
 from .atomic import write_json
 from .control import DEFAULT_BANDWIDTH_RAD_S, FEEDFORWARD_KINDS
+from .protocols import import_optional
 from .scenario import PAPER_SCENARIO, load_scenario
 
 
 def register_modules(sub: argparse._SubParsersAction, names) -> None:
     """Let each of the modules ``names`` add its subcommands; skip a module whose package is absent."""
     for name in names:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
-                raise  # a real import error inside an existing module
-            continue
-        module.register(sub)
+        module = import_optional(name)
+        if module is not None:
+            module.register(sub)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -113,6 +113,17 @@ class Backend(Protocol):
     def close(self) -> None: ...
 
 
+def import_optional(name: str):
+    """The module ``name``, or None if it (or its package) is not installed; an import error
+    inside a module that exists still raises."""
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
+            raise
+        return None
+
+
 def backend_class(name: str) -> type:
     """The backend class registered as ``name`` (lazy import; unknown names are a WaiterError)."""
     from .errors import BackendError
@@ -120,12 +131,9 @@ def backend_class(name: str) -> type:
     if name not in BACKENDS:
         raise BackendError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
     module_name, _, attr = BACKENDS[name].partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name is not None and module_name.startswith(exc.name):
-            raise BackendError(f"backend {name!r} is not available: no module {module_name}") from None
-        raise
+    module = import_optional(module_name)
+    if module is None:
+        raise BackendError(f"backend {name!r} is not available: no module {module_name}")
     try:
         return getattr(module, attr)
     except AttributeError:
