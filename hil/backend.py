@@ -13,6 +13,7 @@ import warnings
 
 import numpy as np
 
+from waiter_env.control import default_gains
 from waiter_env.plant import MeasurementNoise, Plant, PlantConfig
 from waiter_env.protocols import BackendState, StepBlock
 
@@ -46,7 +47,8 @@ class HilBackend:
         model = scenario.robot_model(friction=False)
         self._limits = (np.asarray(model.q_min_rad), np.asarray(model.q_max_rad),
                         np.asarray(scenario.limits.qd_max_rad_s, float), np.asarray(scenario.limits.tau_max_nm, float))
-        self._gains = gains
+        # fixed once at the first start, as SimBackend does, not re-derived at every reset's q0
+        self._gains = gains if gains is not None else default_gains(model, self.plant.q0, self.dt_s)
         self._ods = object_dictionaries(NODE_IDS)
         self.rig: HilRig | None = None
         self.reset()
