@@ -2,6 +2,7 @@
 
 Prints one JSON object as its last line:
 - objective_ms: log cond of the information matrix with its analytic gradient (250 grid times);
+- log_cond_ms: log cond alone, what SLSQP's per-iteration callback reads;
 - fd_gradient_ms: the same gradient by forward differences (what SLSQP would do without it);
 - constraints_ms: all excitation constraints with their Jacobian (limits, torque, clearance);
 - clearance_us: one f(q) (eq. 9) from pybullet.getClosestPoints;
@@ -57,6 +58,7 @@ def main() -> None:
             cons.inequality_jac(x)
 
         objective_s = best_of(lambda: obj.value_and_grad(x))
+        log_cond_s = best_of(lambda: obj.log_cond(x))
         fd_s = best_of(fd_gradient, 1)
         constraints_s = best_of(constraints, 3)
         clearance_s = best_of(lambda: clearance.distance(x[::11]), 50)
@@ -66,7 +68,7 @@ def main() -> None:
     sim_s = time.perf_counter() - t
     fit_s = best_of(lambda: fit(model, base, process(raw, mconf), scenario.limits.tau_max_nm), 3)
     print(json.dumps({
-        "objective_ms": 1e3 * objective_s, "fd_gradient_ms": 1e3 * fd_s,
+        "objective_ms": 1e3 * objective_s, "log_cond_ms": 1e3 * log_cond_s, "fd_gradient_ms": 1e3 * fd_s,
         "gradient_speedup": fd_s / objective_s, "constraints_ms": 1e3 * constraints_s,
         "clearance_us": 1e6 * clearance_s, "plant_steps_per_s": len(raw.t_s) / sim_s,
         "plant_rtf": len(raw.t_s) * raw.dt_s / sim_s, "fit_ms": 1e3 * fit_s}))
