@@ -1,4 +1,4 @@
-"""The drive interface (DESIGN.md, "Drive interface"): CiA 402 drive emulators on a CAN bus.
+"""The drive interface (docs/design.md, "Drive interface"): CiA 402 drive emulators on a CAN bus.
 
 Modules, one job each:
 

@@ -6,6 +6,7 @@ import pytest
 from hil.faults import FaultSpecError, parse_fault_specs
 from hil.runner import HilConfig
 from test_hil_helpers import gentle_plan, make_rig
+from waiter_env.truth import TruthSpec
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +150,9 @@ def test_quick_stop_decelerates_at_0x6085(scenario):
     from hil.master import DriveSettings
     from waiter_env.plant import default_start
     q0 = default_start(scenario)
+    # the drive's ramp law on a plant that is its nominal model: on the true robot its held torque
+    # offset (the nominal friction) lets the axis lag the ramp
+    scenario = scenario.with_truth(TruthSpec())
     rig = make_rig(scenario, q0, HilConfig(settings=DriveSettings(quick_stop_decel_rad_s2=40.0)))
     model = scenario.robot_model()
     w, T = 2.0, rig.config.bus.cycle_s

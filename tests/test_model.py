@@ -4,6 +4,7 @@ import pybullet as pb
 import pytest
 
 from waiter_env.plant import Plant, PlantConfig
+from waiter_env.truth import true_robot_model
 
 
 @pytest.fixture(scope="module")
@@ -19,12 +20,18 @@ def random_states(model, rng, n):
         yield (rng.uniform(lo, hi), rng.uniform(-1, 1, 6) * model.qd_max_rad_s, rng.uniform(-20, 20, 6))
 
 
-def test_pybullet_inverse_dynamics_equals_pinocchio_rnea(bare_plant, model, rng):
+def test_pybullet_inverse_dynamics_equals_pinocchio_rnea(bare_plant, scenario, model, rng):
+    """The plant is the true robot: Pinocchio on plant.urdf (truth applied) is the plant's
+    dynamics, and the nominal model is measurably not."""
+    true_model = true_robot_model(scenario)
+    worst_nominal = 0.0
     for q, qd, qdd in random_states(model, rng, 50):
         tau_pb = np.array(bare_plant.client.calculateInverseDynamics(
             bare_plant.robot_id, q.tolist(), qd.tolist(), qdd.tolist()))
-        tau_pin = model.rigid_body_torque(q, qd, qdd)
+        tau_pin = true_model.rigid_body_torque(q, qd, qdd)
         assert np.allclose(tau_pb, tau_pin, rtol=1e-6, atol=1e-6 * np.abs(tau_pin).max())
+        worst_nominal = max(worst_nominal, np.abs(model.rigid_body_torque(q, qd, qdd) - tau_pb).max())
+    assert worst_nominal > 10.0  # N m: the truth's masses are 5-20 % off
 
 
 # PyBullet 3.2.7's pip wheel hands link states out in single precision (getLinkState returns

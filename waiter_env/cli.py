@@ -11,7 +11,8 @@ from tqdm import tqdm
 from .atomic import write_json
 from .control import DEFAULT_BANDWIDTH_RAD_S, FEEDFORWARD_KINDS
 from .protocols import import_optional
-from .scenario import PAPER_SCENARIO, load_scenario
+from .errors import ScenarioError
+from .scenario import PAPER_SCENARIO, Scenario, load_scenario
 
 
 def register_modules(sub: argparse._SubParsersAction, names) -> None:
@@ -27,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Validate a scenario TOML file.",
                        epilog="example: waiter scenario waiter_env/scenarios/paper.toml")
     p.add_argument("file", nargs="?", default=str(PAPER_SCENARIO))
+    add_truth_option(p)
     p.set_defaults(func=cmd_scenario)
 
     p = sub.add_parser("hold", help="hold the tray level in the plant and report the cups' drift",
@@ -34,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and PD, and report how far each cup drifts.",
                        epilog="example: waiter hold --seconds 2 --out logs/hold")
     add_scenario_option(p)
+    add_truth_option(p)
     p.add_argument("--seconds", type=float, default=2.0, help="simulated time, s")
     p.add_argument("--gui", action="store_true", help="open PyBullet's GUI")
     p.add_argument("--out", type=Path, default=None, help="folder for hold.json")
@@ -61,6 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare", action="store_true",
                    help="also run the other feed-forwards (identified if --model, nominal, none) into subfolders")
     p.add_argument("--seed", type=int, default=0, help="seed of the backend's measurement noise")
+    add_truth_option(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -68,18 +72,35 @@ def add_scenario_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
 
 
+def add_truth_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--truth-seed", type=int, default=None, metavar="N",
+                   help="simulate a seeded random true robot (waiter_env/truth.py's ranges) instead of the "
+                        "scenario's [truth]; only the plant sees it")
+
+
+def with_truth_seed(scenario: Scenario, args) -> Scenario:
+    """The scenario with ``--truth-seed``'s random truth, if the option was given."""
+    seed = getattr(args, "truth_seed", None)
+    if seed is None:
+        return scenario
+    if seed < 0:
+        raise ScenarioError(f"--truth-seed must be >= 0, got {seed}")
+    return scenario.with_random_truth(seed)
+
+
 def cmd_scenario(args) -> int:
-    scenario = load_scenario(args.file)
+    scenario = with_truth_seed(load_scenario(args.file), args)
     path = scenario.wrist_path()
+    truth = "the nominal model" if scenario.truth.is_nominal else scenario.truth_report()["source"]
     print(f"{args.file}: valid. Path {path.length_m():.3f} m, {scenario.cups.count} cups, "
-          f"mu = {scenario.cups.mu}, margin {scenario.limits.margin:.0%}")
+          f"mu = {scenario.cups.mu}, margin {scenario.limits.margin:.0%}; the plant simulates {truth}")
     return 0
 
 
 def cmd_hold(args) -> int:
     from .plant import Plant, PlantConfig
 
-    scenario = load_scenario(args.scenario)
+    scenario = with_truth_seed(load_scenario(args.scenario), args)
     model = scenario.robot_model()
     with Plant(scenario, PlantConfig(gui=args.gui)) as plant:
         q_ref = plant.q
@@ -91,7 +112,8 @@ def cmd_hold(args) -> int:
     result = {"seconds": args.seconds, "max_cup_slip_m": slip.tolist()}
     print(json.dumps(result))
     if args.out is not None:
-        write_json(Path(args.out) / "hold.json", result)
+        scenario.write_plant_urdf(args.out)
+        write_json(Path(args.out) / "hold.json", {**result, "truth": scenario.truth_report()})
     return 0 if np.all(slip < 1e-4) else 1
 
 

@@ -1,8 +1,10 @@
 """The plant: PyBullet simulates the torque-driven arm, its tray and the loose cups.
 
-One ``BulletClient`` per plant, never the default client. The only dynamics are the URDF's
-(inertias from the file, PyBullet's link and joint damping off) plus the scenario's joint
-friction, and the cups rest on the tray with isotropic Coulomb friction mu (eq. 17).
+One ``BulletClient`` per plant, never the default client. The plant simulates the true robot,
+not the nominal model: the URDF with the scenario's [truth] applied (masses, centres of mass,
+inertias, a tray payload; ``waiter_env/truth.py``) and the true joint friction. Its only dynamics
+are those (inertias from the file, PyBullet's link and joint damping off), and the cups rest on
+the tray with isotropic Coulomb friction mu (eq. 17).
 
 The cups are links of the robot's multibody, each hung from the tray by free, undriven joints
 (``cup_links``): PyBullet then integrates their offsets in E, and a sticking cup does not creep as
@@ -97,7 +99,9 @@ class Plant:
         self.config = config
         self.dt_s = scenario.plant.dt_s
         self.tau_max_nm = np.array(scenario.limits.tau_max_nm, float)
-        self.friction = scenario.friction.joint_friction
+        # the true robot: only the plant reads the scenario's [truth] (waiter_env/truth.py)
+        self.friction = scenario.truth.friction(scenario.friction.joint_friction)
+        self._urdf_text = scenario.plant_urdf_text()
         self._rng = np.random.default_rng(0)
         self.client = BulletClient(connection_mode=pb.GUI if config.gui else pb.DIRECT)
         self._cid = self.client._client
@@ -128,15 +132,16 @@ class Plant:
         self._set_joints(self.q0, np.zeros(6))
 
     def _load_robot(self) -> int:
-        """The scenario's URDF, with the cups appended under the tray when the plant has cups."""
+        """The true robot (``Scenario.plant_urdf_text``: the URDF with [truth] applied), with the
+        cups appended under the tray when the plant has cups."""
         flags = pb.URDF_USE_INERTIA_FROM_FILE
-        if not self.config.with_cups:
-            return self.client.loadURDF(str(self.scenario.urdf), useFixedBase=True, flags=flags)
-        text = cup_links.with_cups(Path(self.scenario.urdf).read_text(), self.scenario.cups, CUP_FOOT_RADIUS_M,
-                                   rotation=self.config.cup_rotation)
-        flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+        text = self._urdf_text
+        if self.config.with_cups:
+            text = cup_links.with_cups(text, self.scenario.cups, CUP_FOOT_RADIUS_M,
+                                       rotation=self.config.cup_rotation)
+            flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         with tempfile.TemporaryDirectory(prefix="waiter_plant_") as tmp:
-            urdf = Path(tmp) / "robot_with_cups.urdf"
+            urdf = Path(tmp) / "plant.urdf"
             urdf.write_text(text)
             return self.client.loadURDF(str(urdf), useFixedBase=True, flags=flags)
 
@@ -289,20 +294,25 @@ class Plant:
         return x.reshape(n, 3), v.reshape(n, 3)
 
     def cup_slip_m(self) -> np.ndarray:
-        """Each cup's displacement in E since reset, (n_cups,) m."""
+        """Each cup's slip since reset, (n_cups,) m: its displacement in the tray's plane (E's x-y)."""
         return self.cup_readouts()[1]
+
+    def cup_sink_m(self) -> np.ndarray:
+        """Each cup's vertical settling into its contact since reset, (n_cups,) m (down positive):
+        the solver's contact penetration, not slip."""
+        return -self._cup_slides()[0][:, 2]
 
     def cup_fell(self) -> np.ndarray:
         """(n_cups,) bool: the cup is no longer on the tray (off its footprint or below its top)."""
         return self.cup_readouts()[2]
 
     def cup_readouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """From one read of the cups' joints: positions in E (n_cups, 3) m, displacements since
-        reset (n_cups,) m and fallen flags (n_cups,) bool."""
+        """From one read of the cups' joints: positions in E (n_cups, 3) m, slip since reset in the
+        tray's plane (n_cups,) m and fallen flags (n_cups,) bool."""
         offset = self._cup_slides()[0]
         pos = self.cups.start_E + offset
         fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
-        return pos, np.linalg.norm(offset, axis=1), fell
+        return pos, np.linalg.norm(offset[:, :2], axis=1), fell
 
     def render(self, width: int = 480, height: int = 360) -> np.ndarray:
         """An RGB image (height, width, 3) uint8 from TinyRenderer (works headless)."""

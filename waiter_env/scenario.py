@@ -14,11 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .errors import ScenarioError, UnreachableError
 from .friction import JointFriction
 from .model import RobotModel
 from .path import WristPath
 from .robot_description import SCENARIOS_DIR, tray_footprint, urdf_path
+from .truth import TruthSpec, check_physical, true_urdf, truth_report
 from .wrist_ik import IKConfig
 
 PAPER_SCENARIO = SCENARIOS_DIR / "paper.toml"
@@ -121,6 +123,7 @@ class Scenario:
     friction: FrictionSpec
     ocp: OcpSpec
     plant: PlantSpec
+    truth: TruthSpec = TruthSpec()
     source: str = "<dict>"
 
     @classmethod
@@ -147,12 +150,23 @@ class Scenario:
             out[f.name] = {k.name: _plain(getattr(part, k.name)) for k in dataclasses.fields(part)}
         return out
 
+    def with_truth(self, truth: TruthSpec) -> "Scenario":
+        """A copy whose plant simulates ``truth``."""
+        return self.replace(truth=truth.to_dict())
+
+    def with_random_truth(self, seed: int) -> "Scenario":
+        """A copy whose plant simulates the seeded random truth ``TruthSpec.random(seed)``."""
+        return self.with_truth(TruthSpec.random(seed, self.urdf.read_text()))
+
     def replace(self, **changes) -> "Scenario":
         """A copy with sections or ``section__field`` values changed, validated again."""
         raw = self.to_dict()
         for key, value in changes.items():
             section, _, name = key.partition("__")
-            raw[section][name] = _plain(value)
+            if name:
+                raw[section][name] = _plain(value)
+            else:
+                raw[section] = value
         return Scenario.from_dict(raw, self.source)
 
     # --- derived objects ----------------------------------------------------------------------
@@ -162,6 +176,24 @@ class Scenario:
 
     def wrist_path(self) -> WristPath:
         return WristPath(self.path.control_points_m, self.path.degree)
+
+    def plant_urdf_text(self) -> str:
+        """The URDF the plant loads: the scenario's robot with [truth] applied (``truth``). Only
+        the plant and the files that record what it simulated read it."""
+        return true_urdf(self.urdf.read_text(), self.truth)
+
+    def truth_report(self) -> dict:
+        """The true robot's parameters for a run's JSON (``truth.truth_report``)."""
+        return truth_report(self.urdf.read_text(), self.truth, self.friction.joint_friction,
+                            "nominal (no [truth] section)" if self.truth.is_nominal else self.truth.note or self.source)
+
+    def write_plant_urdf(self, out_dir: str | Path) -> Path:
+        """Write ``plant.urdf`` (the URDF the plant loads, truth applied, cups left out) into
+        out_dir, atomically; returns its path."""
+        path = Path(out_dir) / "plant.urdf"
+        with atomic_path(path) as tmp:
+            tmp.write_text(self.plant_urdf_text())
+        return path
 
     def robot_model(self, friction: bool = True) -> RobotModel:
         """The nominal model: URDF inertias plus (unless ``friction=False``) the declared friction."""
@@ -196,6 +228,7 @@ class Scenario:
             raise ScenarioError(f"{src}: robot: {exc}") from None
         if not self.urdf.is_file():
             raise ScenarioError(f"{src}: robot.urdf: no such file {self.urdf}")
+        check_physical(self.urdf.read_text(), self.truth, src)
         self._check_cups_on_tray()
         self._check_path()
 
@@ -233,7 +266,7 @@ class Scenario:
 
 
 _SECTION_TYPES = {"robot": RobotSpec, "path": PathSpec, "cups": CupSpec, "limits": Limits,
-                  "friction": FrictionSpec, "ocp": OcpSpec, "plant": PlantSpec}
+                  "friction": FrictionSpec, "ocp": OcpSpec, "plant": PlantSpec, "truth": TruthSpec}
 
 
 def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
@@ -258,7 +291,7 @@ def _parse_section(data, name: str, cls, source: str):
     values = {}
     for key, f in known.items():
         if key not in data:
-            if f.default is dataclasses.MISSING:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise ScenarioError(f"{source}: missing key {name}.{key}")
             continue
         values[key] = _convert(data[key], f.metadata["shape"], f"{name}.{key}", source)

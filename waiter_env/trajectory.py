@@ -1,4 +1,4 @@
-"""The trajectory file shared by planners, control, env, hil and benchmarks (DESIGN.md).
+"""The trajectory file shared by planners, control, env, hil and benchmarks (docs/design.md).
 
 ``NAME.npz`` holds the shooting nodes, the jerk input and the dense 400 us joint trajectory;
 ``NAME.json`` the scenario, the solver's report and the constraint ratios. Both are written
