@@ -98,7 +98,8 @@ class ExcitationConfig:
 @dataclass
 class ExcitationResult:
     """The seeded start and the optimized excitation, with their condition numbers (of the
-    weighted information matrix) and the fine-grid checks."""
+    weighted information matrix) and the fine-grid checks. ``source`` says where it came from
+    (``excitation_store``: "optimized" or "stored", with the stored file's name and key)."""
 
     start: FourierTrajectory
     optimized: FourierTrajectory
@@ -107,6 +108,7 @@ class ExcitationResult:
     check_start: dict
     check_optimized: dict
     solver: dict = field(default_factory=dict)
+    source: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"start": self.start.to_json(), "optimized": self.optimized.to_json(),
@@ -114,7 +116,35 @@ class ExcitationResult:
                 "cond_information_optimized": self.cond_optimized,
                 "cond_ratio": self.cond_start / self.cond_optimized,
                 "check_start": self.check_start, "check_optimized": self.check_optimized,
-                "solver": self.solver}
+                "solver": self.solver, "source": self.source}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "ExcitationResult":
+        """The result ``to_json`` wrote, exactly (JSON keeps every float's bits).
+
+        Raises:
+            IdentificationError: a field is missing, of the wrong shape or not finite.
+        """
+        try:
+            trajs = [_trajectory_from_json(doc[name]) for name in ("start", "optimized")]
+            conds = [float(doc[f"cond_information_{name}"]) for name in ("start", "optimized")]
+            checks = [dict(doc[f"check_{name}"]) for name in ("start", "optimized")]
+            solver = dict(doc.get("solver", {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise IdentificationError(f"not an excitation result: {type(exc).__name__} {exc}") from None
+        if not all(np.isfinite(c) and c >= 1.0 for c in conds):
+            raise IdentificationError(f"not an excitation result: condition numbers {conds}")
+        return cls(*trajs, *conds, *checks, solver=solver, source=dict(doc.get("source", {})))
+
+
+def _trajectory_from_json(doc: dict) -> FourierTrajectory:
+    w0 = float(doc["w0_rad_s"])
+    coeffs = np.asarray(doc["coefficients"], float)
+    if coeffs.ndim != 2 or coeffs.shape[0] != N or coeffs.shape[1] % 2 != 1 or not np.all(np.isfinite(coeffs)):
+        raise ValueError(f"coefficients of shape {coeffs.shape} (want 6 x (1 + 2 N_F), finite)")
+    if not (np.isfinite(w0) and w0 > 0):
+        raise ValueError(f"w0_rad_s = {w0}")
+    return FourierTrajectory(w0, coeffs)
 
 
 def seeded_start(model: RobotModel, clearance: Clearance, limits: ExcitationLimits,
@@ -164,8 +194,16 @@ class _Epigraph:
         g[self.n_x], g[self.n_x + 1] = 1.0, -1.0
         return float(z[self.n_x] - z[self.n_x + 1]), g
 
+    def log_eigenvalues(self, x) -> np.ndarray:
+        """The values of ``ConditionObjective.log_eigenvalues`` without their gradients, bit for
+        bit: SLSQP's line search reads only values, and the gradients cost about 7 times as much."""
+        A = self.obj.matrix(x)
+        lam = np.linalg.eigh(A.T @ A)[0]
+        idx = list(range(self.n_low)) + list(range(len(lam) - self.n_high, len(lam)))
+        return np.log(np.sqrt(np.maximum(lam[idx], 1e-300)) ** 2)
+
     def _eigen(self, z):
-        v, _ = self.obj.log_eigenvalues(z[:self.n_x], self.n_low, self.n_high)
+        v = self.log_eigenvalues(z[:self.n_x])
         return np.concatenate([v[:self.n_low] - z[self.n_x + 1], z[self.n_x] - v[self.n_low:]])
 
     def _eigen_jac(self, z):
