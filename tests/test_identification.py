@@ -19,6 +19,7 @@ from planners.identification.regressor import stacked_regressor
 from planners.identification.verification import verify
 from waiter_env.atomic import write_json
 from waiter_env.identified import identified_model
+from waiter_env.truth import true_robot_model
 
 SMALL = ExcitationConfig(n_objective=100, n_constraint=80, n_clearance=40, n_check=2000, max_iter=40)
 
@@ -46,8 +47,14 @@ def excitation(scenario, model, base, clearance, limits):
 
 
 @pytest.fixture(scope="module")
-def p_true(model, base):
-    return base.from_standard(model.standard_parameters())
+def true_model(scenario):
+    return true_robot_model(scenario)
+
+
+@pytest.fixture(scope="module")
+def p_true(true_model, base):
+    """The plant's robot (scenario [truth]) in base parameters."""
+    return base.from_standard(true_model.standard_parameters())
 
 
 def exact_samples(traj: FourierTrajectory, n: int):
@@ -68,27 +75,32 @@ def test_base_parameters_reproduce_every_standard_vector(model, base):
         assert np.abs(base.columns(Y) @ (base.base_map @ pi) - full).max() < 1e-9 * np.abs(full).max()
 
 
-def test_identified_file_of_true_base_parameters_gives_the_plant_torques(scenario, model, base, p_true, tmp_path):
+def test_identified_file_of_true_base_parameters_gives_the_plant_torques(scenario, true_model, base, p_true,
+                                                                        tmp_path):
     """standard_equivalent of the true base parameters, loaded as the planner loads it, predicts
-    the true (URDF + friction) inverse dynamics."""
+    the true robot's (plant.urdf + true friction) inverse dynamics."""
     nominal = scenario.robot_model(friction=False)
     pi = base.standard_equivalent(p_true, nominal.standard_parameters())
     write_json(tmp_path / "identified.json", {"standard_equivalent": pi})
     loaded = identified_model(nominal, tmp_path / "identified.json")
-    for q, qd, qdd in zip(*random_states(model, 5, seed=3)):
-        expect = model.inverse_dynamics(q, qd, qdd)
+    for q, qd, qdd in zip(*random_states(true_model, 5, seed=3)):
+        expect = true_model.inverse_dynamics(q, qd, qdd)
         assert np.allclose(loaded.inverse_dynamics(q, qd, qdd), expect, rtol=1e-9, atol=1e-9)
 
 
 # --- exact recovery and bad data -----------------------------------------------------------------
-def test_noise_free_data_recovers_the_true_base_parameters(scenario, model, base, p_true, excitation):
+def test_noise_free_data_recovers_the_true_base_parameters(scenario, model, base, true_model, p_true, excitation):
+    """Exact torques of the true robot, regressor of the nominal kinematics: the fit finds the
+    truth's base parameters, which the nominal model's are not."""
     q, qd, qdd = exact_samples(excitation.optimized, 600)
-    tau = np.array([model.inverse_dynamics(*z) for z in zip(q, qd, qdd)])  # rnea + friction
+    tau = np.array([true_model.inverse_dynamics(*z) for z in zip(q, qd, qdd)])  # rnea + friction
     est = weighted_least_squares(base.columns(stacked_regressor(model, q, qd, qdd)), tau,
                                  scenario.limits.tau_max_nm)
     big = np.abs(p_true) > 1e-3
     assert np.all(np.abs(est.p_base - p_true)[big] <= 1e-6 * np.abs(p_true[big]))
     assert np.all(np.abs(est.p_base - p_true) <= 1e-6 * np.abs(p_true).max())
+    p_nominal = base.from_standard(model.standard_parameters())
+    assert np.abs(p_nominal - p_true).max() > 0.05 * np.abs(p_true).max()
 
 
 def test_rank_deficient_data_is_refused(scenario, model, base, excitation):
@@ -172,7 +184,7 @@ def test_noisy_plant_identification_beats_nominal_model(scenario, model, base, c
                                                         p_true):
     """Default encoder quantization and torque noise, qd/qdd from the sampled q: on a second,
     different trajectory the RMS torque error is <= 3 % of Q_max on every joint and below the
-    nominal (URDF, no friction) model's."""
+    nominal model's (URDF and nominal friction), which the true plant is not."""
     mconf = MeasurementConfig(n_periods=1.0)
     assert mconf.noise is not None and mconf.noise.tau_std_frac > 0 and mconf.noise.encoder_resolution_rad > 0
     tau_max = scenario.limits.tau_max_nm
@@ -186,8 +198,7 @@ def test_noisy_plant_identification_beats_nominal_model(scenario, model, base, c
     other = seeded_start(model, clearance, limits, SMALL, seed=1000)
     assert not np.allclose(other.coefficients, excitation.optimized.coefficients)
     data = process(run_on_plant(scenario, other, mconf, seed=1, progress=False), mconf)
-    summary, _ = verify(model, base, est.p_base, scenario.robot_model(friction=False).standard_parameters(),
-                        data, tau_max)
+    summary, _ = verify(model, base, est.p_base, model.standard_parameters(), data, tau_max)
     err, err_nom = np.array(summary["rel_rms_error"]), np.array(summary["rel_rms_error_nominal"])
     assert err.shape == (6,)
     assert np.all(err <= 0.03), err
@@ -235,3 +246,24 @@ def test_cli_defaults_match_the_library_defaults():
 
     assert cli.DEFAULT_TAU_NOISE == MeasurementNoise().tau_std_frac
     assert cli.DEFAULT_CUTOFF_HZ == MeasurementConfig().cutoff_hz
+
+
+def test_identify_recovers_a_seeded_truth(tmp_path):
+    """`waiter identify --truth-seed`: a plant the model has never seen, recovered from its
+    measurements: <= 1 % of Q_max RMS on every joint of the verification run, better than the
+    nominal model everywhere; the base parameters that matter within 5 % of the truth's."""
+    from waiter_cli import main
+    from waiter_env.scenario import load_scenario
+
+    assert main(["identify", "--out", str(tmp_path), "--periods", "1", "--truth-seed", "11", "--quiet"]) == 0
+    doc = json.loads((tmp_path / "identified.json").read_text())
+    v = doc["verification"]
+    err, err_nom = np.array(v["rel_rms_error"]), np.array(v["rel_rms_error_nominal"])
+    assert np.all(err <= 0.01) and np.all(err < err_nom), (err, err_nom)
+    b = v["base_param_error"]
+    assert len(b["significant"]) >= 10 and b["max_abs_rel_error_significant"] <= 0.05, b
+    assert max(b["torque_rel_rms_error"]) <= 0.002
+    drawn = load_scenario().with_random_truth(11).truth
+    assert doc["truth"]["spec"]["mass_factors"] == pytest.approx(drawn.mass_factors.tolist())
+    assert doc["base_param_rel_error"] == pytest.approx(b["rel_error"])
+    assert (tmp_path / "plant.urdf").read_text().count("<link") >= 8

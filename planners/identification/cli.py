@@ -5,11 +5,13 @@ The heavy modules (PyBullet prints a banner on import) load only when the comman
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from waiter_env.cli import add_truth_option, with_truth_seed
 from waiter_env.scenario import PAPER_SCENARIO, load_scenario
 
 from .errors import IdentificationError
@@ -24,7 +26,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Find the base parameters, optimize a Fourier excitation (min cond of the "
                     "weighted information matrix), measure it on the PyBullet plant, fit by "
                     "weighted least squares and verify on a second trajectory.",
-        epilog="example: waiter identify --out logs")
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="The optimized excitation of the paper's scenario ships with the package and is loaded\n"
+               "when everything it depends on matches (its key); otherwise it is optimized (minutes).\n\n"
+               "examples:\n  waiter identify --out logs\n"
+               "  waiter identify --optimize-excitation --save-excitation "
+               "planners/assets/excitation_paper.json --out logs\n"
+               "                       # regenerate the shipped excitation")
     p.add_argument("--out", type=Path, default=Path("logs"), help="folder for identified.json and identification.png")
     p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the excitation start and the noise")
@@ -38,7 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-noise", action="store_true", help="exact readouts (no quantization, no torque noise)")
     p.add_argument("--cutoff-hz", type=float, default=DEFAULT_CUTOFF_HZ,
                    help="zero-phase low-pass corner for q and torques, Hz")
+    p.add_argument("--optimize-excitation", action="store_true",
+                   help="optimize the excitation even when a stored one (planners/assets/excitation_*.json) matches")
+    p.add_argument("--save-excitation", type=Path, default=None, metavar="PATH",
+                   help="also write the excitation used, with its key, to PATH (.json), atomically")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_truth_option(p)
     p.set_defaults(func=cmd_identify)
 
 
@@ -62,23 +75,38 @@ def config_from_args(args):
     excitation.check()
     measurement = MeasurementConfig(n_periods=args.periods, noise=noise, cutoff_hz=args.cutoff_hz)
     measurement.check()
-    return IdentifyConfig(excitation=excitation, measurement=measurement, seed=args.seed)
+    if args.save_excitation is not None and args.save_excitation.suffix != ".json":
+        raise IdentificationError(f"--save-excitation must name a .json file, got {args.save_excitation}")
+    return IdentifyConfig(excitation=excitation, measurement=measurement, seed=args.seed,
+                          optimize_excitation=args.optimize_excitation)
 
 
 def cmd_identify(args) -> int:
     from .pipeline import identify
 
     config = config_from_args(args)
-    scenario = load_scenario(args.scenario)
+    scenario = with_truth_seed(load_scenario(args.scenario), args)
     result = identify(scenario, config, progress=not args.quiet)
     json_path, png_path = result.write(args.out)
     v, exc = result.verification, result.excitation
+    print(f"waiter identify: excitation: {source_line(exc.source)}", file=sys.stderr)
+    if args.save_excitation is not None:
+        from .excitation_store import save_stored
+        print(f"waiter identify: excitation saved to {save_stored(args.save_excitation, exc)}", file=sys.stderr)
     print(f"base parameters: {result.base.n_base} (of 72 standard, friction included)")
     print(f"excitation: cond(information) {exc.cond_start:.4g} at the seeded start -> "
           f"{exc.cond_optimized:.4g} optimized ({exc.cond_start / exc.cond_optimized:.1f}x), "
           f"clearance >= {exc.check_optimized['min_clearance_m']:.3f} m")
     print("verification RMS error / Q_max per joint: identified "
-          + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error"]) + "; nominal without friction "
+          + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error"]) + "; nominal model "
           + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error_nominal"]))
     print(f"wrote {json_path} and {png_path} in {result.wall_time_s['total']:.1f} s")
     return 0
+
+
+def source_line(source: dict) -> str:
+    """Where the excitation came from, in one line."""
+    key = source.get("key", "?")[:12]
+    if source.get("kind") == "stored":
+        return f"stored result {source['asset']} (key {key}...), not re-optimized (--optimize-excitation does)"
+    return f"optimized in {source.get('optimize_s', float('nan')):.1f} s ({source.get('reason', '')}; key {key}...)"

@@ -4,7 +4,8 @@ torques, and estimate qd and qdd from the sampled q alone by zero-phase filterin
 differentiation, as on a real robot.
 
 The feed-forward is the nominal model's (``scenario.robot_model()``: URDF inertias plus the
-scenario's declared friction; without the friction term slow joints stick-slip). The drive's PD
+scenario's declared friction; without the friction term slow joints stick-slip), or on a
+re-measurement the last estimate's (``pipeline.IdentifyConfig.remeasure``). The drive's PD
 loop reads the plant's state (a drive has its own velocity observer); the identification sees
 only what ``Plant.measured_q`` and ``Plant.measured_tau`` report.
 """
@@ -96,10 +97,15 @@ class ProcessedData:
 
 
 def run_on_plant(scenario: Scenario, traj: FourierTrajectory, config: MeasurementConfig,
-                 seed: int, progress: bool = True, desc: str = "plant") -> Measurement:
-    """Track ``traj`` on the plant (no cups) from rest at traj(0) for n_periods periods."""
+                 seed: int, progress: bool = True, desc: str = "plant", feedforward=None) -> Measurement:
+    """Track ``traj`` on the plant (no cups) from rest at traj(0) for n_periods periods.
+
+    ``feedforward``: the RobotModel whose inverse dynamics is the feed-forward (default: the
+    nominal model); the PD gains always come from the nominal model.
+    """
     config.check()
     nominal = scenario.robot_model()
+    ff_model = nominal if feedforward is None else feedforward
     dt = scenario.plant.dt_s
     n_steps = int(round(config.n_periods * traj.period_s / dt))
     t = np.arange(n_steps) * dt
@@ -114,7 +120,7 @@ def run_on_plant(scenario: Scenario, traj: FourierTrajectory, config: Measuremen
                       disable=not progress):
             q, qd = plant.q, plant.qd
             m_ii = np.diag(pin.crba(nominal.model, nominal.data, q))
-            tau = nominal.inverse_dynamics(q_ref[k], qd_ref[k], qdd_ref[k]) \
+            tau = ff_model.inverse_dynamics(q_ref[k], qd_ref[k], qdd_ref[k]) \
                 + m_ii * w * w * (q_ref[k] - q) + 2.0 * m_ii * w * (qd_ref[k] - qd)
             q_meas[k] = plant.measured_q()
             plant.step(tau)

@@ -9,14 +9,16 @@ import numpy as np
 
 from waiter_env.atomic import write_json
 from waiter_env.scenario import Scenario
+from waiter_env.truth import true_robot_model
 
 from .base_parameters import BaseParameters, find_base_parameters
 from .clearance import Clearance
 from .estimation import Estimate, weighted_least_squares
-from .excitation import ExcitationConfig, ExcitationLimits, ExcitationResult, optimize_excitation, seeded_start
+from .excitation import ExcitationConfig, ExcitationLimits, ExcitationResult, seeded_start
+from .excitation_store import excitation_for
 from .measurement import MeasurementConfig, ProcessedData, process, run_on_plant
 from .regressor import standard_names, stacked_regressor
-from .verification import plot_verification, verify
+from .verification import base_parameter_error, plot_verification, verify
 
 VERIFICATION_SEED_OFFSET = 1000
 REVERSAL_QD_RAD_S = 0.05
@@ -45,12 +47,24 @@ STANDARD_EQUIVALENT_RULE = (
 
 @dataclass(frozen=True)
 class IdentifyConfig:
-    """Settings of a whole identification run (seeded: the same seed gives the same file)."""
+    """Settings of a whole identification run (seeded: the same seed gives the same file).
+
+    ``optimize_excitation`` re-optimizes the excitation even when a stored one matches
+    (``excitation_store``); by default a matching stored result is loaded instead.
+
+    ``remeasure``: how many times the excitation is measured again with the last estimate's
+    feed-forward and refitted. The first run tracks with the nominal model's feed-forward, whose
+    errors the PD corrects with content near the 15 Hz low-pass; the filter distorts it, which
+    biased the flat tray's Izz by 2.5 % (0.012 kg m^2 here). One re-measurement with the
+    identified feed-forward takes that bias out (1e-5 kg m^2).
+    """
 
     excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
     measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
     base_samples: int = 600
     seed: int = 0
+    optimize_excitation: bool = False
+    remeasure: int = 1
 
 
 @dataclass
@@ -70,8 +84,7 @@ class Identification:
     wall_time_s: dict
 
     def standard_equivalent(self) -> np.ndarray:
-        anchor = self.scenario.robot_model(friction=False).standard_parameters()
-        return self.base.standard_equivalent(self.estimate.p_base, anchor)
+        return standard_equivalent(self.scenario, self.base, self.estimate)
 
     def document(self) -> dict:
         p, p_true = self.estimate.p_base, self.p_true
@@ -86,7 +99,10 @@ class Identification:
             "base_parameters": p.tolist(),
             "base_parameters_std": self.estimate.std.tolist(),
             "base_parameters_true": p_true.tolist(),
-            "base_parameters_rel_error": ((p - p_true) / scale).tolist(),
+            "base_parameters_true_note": "the plant's true robot (scenario [truth], plant.urdf), which "
+                                         "the identification never saw; for judging only",
+            "base_param_rel_error": ((p - p_true) / scale).tolist(),
+            "truth": self.scenario.truth_report(),
             "independent_columns": self.base.independent.tolist(),
             "base_map": self.base.base_map.tolist(),
             "base_definitions": self.base.definitions(),
@@ -110,8 +126,20 @@ class Identification:
         v = self.verification
         plot_verification(png_path, self.traces, self.scenario.limits.tau_max_nm,
                           v["rel_rms_error"], v["rel_rms_error_nominal"])
+        self.scenario.write_plant_urdf(out)
         write_json(json_path, {**self.document(), "plot": png_path.name})
         return json_path, png_path
+
+
+def standard_equivalent(scenario: Scenario, base: BaseParameters, estimate: Estimate) -> np.ndarray:
+    """The (72,) standard-equivalent vector of an estimate (``STANDARD_EQUIVALENT_RULE``)."""
+    anchor = scenario.robot_model(friction=False).standard_parameters()
+    return base.standard_equivalent(estimate.p_base, anchor)
+
+
+def estimated_model(scenario: Scenario, base: BaseParameters, estimate: Estimate):
+    """The nominal kinematics with an estimate's dynamics, as identified.json's readers build it."""
+    return scenario.robot_model().with_parameters(standard_equivalent(scenario, base, estimate))
 
 
 def fit(model, base: BaseParameters, data: ProcessedData, tau_max_nm,
@@ -135,25 +163,31 @@ def identify(scenario: Scenario, config: IdentifyConfig = IdentifyConfig(),
     model = scenario.robot_model()
     tau_max = np.asarray(scenario.limits.tau_max_nm, float)
     base = find_base_parameters(model, config.base_samples, config.seed)
-    p_true = base.from_standard(model.standard_parameters())
+    # the plant's robot, for judging the estimate only: nothing below fits or plans with it
+    p_true = base.from_standard(true_robot_model(scenario).standard_parameters())
     clock.lap("base_parameters")
     limits = ExcitationLimits.from_scenario(scenario, model, config.excitation)
     with Clearance(scenario) as clearance:
-        exc = optimize_excitation(model, base, clearance, limits, tau_max, config.excitation,
-                                  config.seed, progress)
+        exc = excitation_for(model, base, clearance, limits, tau_max, config.excitation, config.seed,
+                             progress, optimize=config.optimize_excitation)
         verif_traj = seeded_start(model, clearance, limits, config.excitation,
                                   config.seed + VERIFICATION_SEED_OFFSET)
     clock.lap("excitation")
     mconf = config.measurement
-    raw = run_on_plant(scenario, exc.optimized, mconf, config.seed, progress, "excitation run")
-    data = process(raw, mconf)
-    estimate = fit(model, base, data, tau_max)
+    feedforward = model
+    for k in range(1 + config.remeasure):
+        raw = run_on_plant(scenario, exc.optimized, mconf, config.seed, progress,
+                           "excitation run" if k == 0 else f"excitation run {k + 1} (identified FF)", feedforward)
+        data = process(raw, mconf)
+        estimate = fit(model, base, data, tau_max)
+        feedforward = estimated_model(scenario, base, estimate)
     clock.lap("measurement_and_fit")
     raw_v = run_on_plant(scenario, verif_traj, mconf, config.seed + VERIFICATION_SEED_OFFSET, progress,
-                         "verification run")
+                         "verification run", feedforward)
     data_v = process(raw_v, mconf)
-    pi_nominal = scenario.robot_model(friction=False).standard_parameters()
-    summary, traces = verify(model, base, estimate.p_base, pi_nominal, data_v, tau_max)
+    summary, traces = verify(model, base, estimate.p_base, model.standard_parameters(), data_v, tau_max)
+    summary.update(moving_sample_errors(traces, data_v.qd, tau_max))
+    summary["base_param_error"] = base_parameter_error(model, base, estimate.p_base, p_true, data_v, tau_max)
     summary["trajectory"] = verif_traj.to_json()
     summary["trajectory_seed"] = config.seed + VERIFICATION_SEED_OFFSET
     clock.lap("verification")
@@ -163,6 +197,20 @@ def identify(scenario: Scenario, config: IdentifyConfig = IdentifyConfig(),
                                   "(scipy.signal.sosfiltfilt) and central differences"}
     return Identification(scenario, config, base, p_true, estimate, exc, limits, summary, traces,
                           measurement, clock.laps)
+
+
+def moving_sample_errors(traces: dict, qd: np.ndarray, tau_max_nm) -> dict:
+    """RMS errors / Q_max per joint on the samples the fit uses (|qd_j| >= REVERSAL_QD_RAD_S).
+
+    What is left outside them is the plant's stiction at velocity reversals, where a joint sticks
+    for a few ms with any torque within +-Coulomb and no sign(qd) model can follow.
+    """
+    keep = np.abs(qd) >= REVERSAL_QD_RAD_S
+    tau_max = np.asarray(tau_max_nm, float)
+    rms = lambda pred: [float(np.sqrt(np.mean((pred[keep[:, j], j] - traces["measured"][keep[:, j], j]) ** 2))
+                              / tau_max[j]) for j in range(len(tau_max))]
+    return {"rel_rms_error_moving": rms(traces["identified"]), "rel_rms_error_nominal_moving": rms(traces["nominal"]),
+            "moving_rule": f"samples with |qd_j| >= {REVERSAL_QD_RAD_S} rad/s, as in the fit"}
 
 
 def _run_summary(raw, data: ProcessedData) -> dict:
