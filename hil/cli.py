@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from waiter_env.cli import add_scenario_option
+from waiter_env.cli import add_scenario_option, add_truth_option, with_truth_seed
 from waiter_env.scenario import load_scenario
 
 
@@ -38,7 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="torque offsets: the plan's tau_ff (default), or eq. (11) recomputed by the master "
                         "from the nominal or identified model, or none")
     p.add_argument("--model", type=Path, default=None, help="identified.json for --feedforward identified")
-    p.add_argument("--cup-payload", action="store_true", help="add the cups to the feed-forward model as a payload")
+    p.add_argument("--no-cup-payload", dest="cup_payload", action="store_false",
+                   help="leave the cups out of a recomputed feed-forward (default: the cups load the tray "
+                        "as a rigid payload, as in the plan's own tau_ff)")
     p.set_defaults(func=cmd_replay)
 
     p = hsub.add_parser("replay-log", help="feed a recorded CAN log to the drives",
@@ -67,6 +69,7 @@ def _bus_options(p: argparse.ArgumentParser) -> None:
 
 def _common(p: argparse.ArgumentParser) -> None:
     add_scenario_option(p)
+    add_truth_option(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--interface", default="virtual", help="python-can interface (default: virtual)")
     p.add_argument("--channel", default=None, help="its channel (default: a unique virtual channel)")
@@ -103,7 +106,7 @@ def cmd_replay(args) -> int:
 
     from .replay import replay_plan
 
-    scenario = load_scenario(args.scenario)
+    scenario = with_truth_seed(load_scenario(args.scenario), args)
     plan = _with_feedforward(Trajectory.load(args.plan), scenario, args)
     result = replay_plan(scenario, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan))
     _print_summary(result.summary)
@@ -128,7 +131,7 @@ def cmd_replay_log(args) -> int:
 
     from .replay import replay_log
 
-    scenario = load_scenario(args.scenario)
+    scenario = with_truth_seed(load_scenario(args.scenario), args)
     q0 = Trajectory.load(args.plan).q[0] if args.plan is not None else None
     result = replay_log(scenario, args.log, args.out, _config(args), q0=q0)
     _print_summary(result.summary)

@@ -57,6 +57,9 @@ def run_figures(trace: dict, tau_max_nm, t_e_s: float | None, final_slip_m, wall
     out = {"t_e_s": t_e_s, "steps": int(n), "wall_s": wall_s,
            "max_cup_slip_m": (np.max(slip, axis=0) if len(slip) else np.asarray(final_slip_m)).tolist(),
            "final_cup_slip_m": np.asarray(final_slip_m).tolist()}
+    sink = trace.get("cup_sink_m", [])
+    if len(sink):
+        out["max_cup_sink_m"] = np.max(np.abs(sink), axis=0).tolist()
     if n:
         sat = np.abs(tau) >= np.asarray(tau_max_nm)
         ratio = np.abs(tau).max(axis=0) / np.asarray(tau_max_nm, float)
@@ -109,6 +112,8 @@ def write_outputs(rig: HilRig, out_dir: Path, log_path: Path, summary: dict) -> 
     write_npz(out_dir / "hil_trace.npz", **trace)
     rig.link.write_log(log_path)
     summary["can_log"] = str(log_path)
+    summary["plant_urdf"] = str(rig.plant.scenario.write_plant_urdf(out_dir))
+    summary["truth"] = rig.plant.scenario.truth_report()
     write_json(out_dir / "hil.json", summary)
     return trace
 

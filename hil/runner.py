@@ -66,7 +66,7 @@ CUP_SAMPLE_CYCLES = 5  # the cups' slip is sampled every 5 bus cycles (10 ms): i
 class Trace:
     """What happened: per plant step (t_s, q, qd, tau_nm, q_ref), per bus cycle (cycle_t_s,
     statusword, position_actual as the master received it) and every CUP_SAMPLE_CYCLES cycles
-    (cup_t_s, cup_slip_m); SI units."""
+    (cup_t_s, cup_slip_m in the tray's plane, cup_sink_m along -z of E); SI units."""
 
     t_s: list = field(default_factory=list)
     q: list = field(default_factory=list)
@@ -78,6 +78,7 @@ class Trace:
     position_actual: list = field(default_factory=list)
     cup_t_s: list = field(default_factory=list)
     cup_slip_m: list = field(default_factory=list)
+    cup_sink_m: list = field(default_factory=list)
 
     def arrays(self) -> dict:
         return {k: np.asarray(v, float if k != "statusword" else np.int64) for k, v in self.__dict__.items()}
@@ -195,6 +196,7 @@ class HilRig:
         if self.plant.cups.count and len(tr.cycle_t_s) % CUP_SAMPLE_CYCLES == 1:
             tr.cup_t_s.append(self.plant.steps * self.dt_s)
             tr.cup_slip_m.append(self.plant.cup_slip_m())
+            tr.cup_sink_m.append(self.plant.cup_sink_m())
 
     def _inject_due(self) -> None:
         now = self.plant_time_s()

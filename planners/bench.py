@@ -14,11 +14,13 @@ Methods, all played in WaiterEnv's "jerk" mode on the same plant:
 Scenario families:
   paper       the paper's scenario, N episodes (the plant is deterministic: they repeat);
   randomized  N seeded draws around it: mu x U(0.85, 1.15); each cup's (x, y) in E shifted by
-              U(-10, 10) mm; every link's mass and inertia (URDF) x U(0.9, 1.1) independently,
-              and the cup mass (the payload) x U(0.9, 1.1).
+              U(-10, 10) mm; a seeded random true robot (``Scenario.with_random_truth``: link
+              masses 5-20 % off, centres of mass 1-3 cm, friction 0.5-2x, a tray payload), and
+              the cup mass x U(0.9, 1.1).
 The planners see the scenario as a user would know it: the true mu and cup positions, but the
-nominal masses; the plant runs the true masses. The env's feed-forward (eq. 11) is likewise the
-nominal model plus nominal cups (written as an identified-model file, see ``controller_model``).
+nominal robot and cup mass; only the plant runs the true robot (the paper family's is the
+scenario's own [truth]). The env's feed-forward (eq. 11) is likewise the nominal model plus
+nominal cups (written as an identified-model file, see ``controller_model``).
 
 Per episode: success (s = 1 at rest, every cup within 2 mm, WaiterEnv's criterion), t_e (the
 time of success), the largest cup slip, the largest constraint ratio (joint velocity, torque and
@@ -31,7 +33,6 @@ import csv
 import io
 import json
 import time
-import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -106,8 +107,8 @@ class Variant:
     index: int
     mu_factor: float = 1.0
     cup_shift_m: tuple = ()  # (n_cups, 2) x, y shifts in E, m
-    link_mass_factors: tuple = ()  # one per URDF link with an inertial
-    payload_factor: float = 1.0
+    truth_seed: int | None = None  # the plant's random true robot (None: the scenario's [truth])
+    payload_factor: float = 1.0  # the cups' true mass over the nominal
 
     @property
     def perturbed(self) -> bool:
@@ -117,7 +118,6 @@ class Variant:
 def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
     """The episodes' scenarios, family by family; the randomized ones from one seeded generator."""
     rng = np.random.default_rng(config.seed)
-    n_links = len(_inertial_links(nominal.urdf))
     out = []
     for family in config.families:
         for k in range(config.episodes):
@@ -129,41 +129,19 @@ def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
                 mu_factor=float(rng.uniform(1 - config.mu_spread, 1 + config.mu_spread)),
                 cup_shift_m=tuple(map(tuple, rng.uniform(-config.cup_shift_m, config.cup_shift_m,
                                                          (nominal.cups.count, 2)))),
-                link_mass_factors=tuple(float(k) for k in
-                                        rng.uniform(1 - config.mass_spread, 1 + config.mass_spread, n_links)),
+                truth_seed=int(rng.integers(2**31)),
                 payload_factor=float(rng.uniform(1 - config.mass_spread, 1 + config.mass_spread))))
     return out
 
 
-def _inertial_links(urdf: Path) -> list:
-    return [link for link in ET.parse(urdf).getroot().findall("link") if link.find("inertial") is not None]
-
-
-def scaled_urdf(urdf: Path, factors, out: Path) -> Path:
-    """A copy of the URDF with link i's mass and inertia tensor times factors[i] (centre of mass kept)."""
-    tree = ET.parse(urdf)
-    links = [link for link in tree.getroot().findall("link") if link.find("inertial") is not None]
-    for link, k in zip(links, factors):
-        inertial = link.find("inertial")
-        mass = inertial.find("mass")
-        mass.set("value", repr(float(mass.get("value")) * float(k)))
-        inertia = inertial.find("inertia")
-        for name in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"):
-            inertia.set(name, repr(float(inertia.get(name)) * float(k)))
-    with atomic_path(out) as tmp:
-        tree.write(tmp, encoding="unicode")
-    return out
-
-
-def variant_scenarios(nominal: Scenario, v: Variant, workdir: Path) -> tuple[Scenario, Scenario]:
+def variant_scenarios(nominal: Scenario, v: Variant) -> tuple[Scenario, Scenario]:
     """(known, true): the scenario the planners see and the one the plant runs."""
     if not v.perturbed:
         return nominal, nominal
     cups = np.asarray(nominal.cups.positions_m, float).copy()
     cups[:, :2] += np.asarray(v.cup_shift_m)
     known = nominal.replace(cups__mu=nominal.cups.mu * v.mu_factor, cups__positions_m=cups)
-    urdf = scaled_urdf(nominal.urdf, v.link_mass_factors, workdir / f"{v.family}_{v.index:03d}.urdf")
-    true = known.replace(robot__urdf=str(urdf.resolve()), cups__mass_kg=nominal.cups.mass_kg * v.payload_factor)
+    true = known.with_random_truth(v.truth_seed).replace(cups__mass_kg=nominal.cups.mass_kg * v.payload_factor)
     return known, true
 
 
@@ -396,7 +374,7 @@ def run_bench(config: BenchConfig, out: str | Path) -> BenchReport:
     episodes = []
     bar = tqdm(total=len(variants) * len(config.methods), desc="bench", unit="episode", disable=not config.progress)
     for v in variants:
-        known, true = variant_scenarios(nominal, v, out / "variants")
+        known, true = variant_scenarios(nominal, v)
         ff = controller_model(known, out / "variants" / f"{v.family}_{v.index:03d}_controller.json")
         env = make_bench_env(true, ff, config.max_steps)
         try:

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from waiter_env.errors import UnreachableError, WaiterError
+from waiter_env.control import with_cup_payload
 from waiter_env.model import RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, dense_grid, joint_trajectory, sample_chain
@@ -60,6 +61,7 @@ class OcpOptions:
     refinements: int = 4  # warm re-solves that tighten families which overshoot between nodes
     dense_tolerance: float = 1e-3  # allowed dense-grid overshoot of a ratio above 1
     progress: bool = True
+    cup_payload: bool = True  # the cups load the tray in the torque constraint and tau_ff
     t_e_bounds_s: tuple[float, float] = (0.05, 60.0)
 
 
@@ -389,6 +391,8 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     """
     options = options or OcpOptions()
     model = model or scenario.robot_model()
+    if options.cup_payload:
+        model = with_cup_payload(model, scenario.cups)  # eq. (29) with the arm's load
     t_start = time.perf_counter()
     try:
         baseline, baseline_error = plan_level_tray(scenario, model), None
@@ -401,6 +405,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
         level = level_tray_ocp(scenario, model, options, baseline) if options.level_check else None
         meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start)
         meta["level_tray"]["toppra_error"] = baseline_error
+        meta["cup_payload"] = options.cup_payload
         return ocp.trajectory(meta)
     except UnreachableError as exc:
         raise PlanningError(f"unreachable path: {exc}") from None

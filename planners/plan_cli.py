@@ -25,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--intervals", type=int, default=None, help="shooting intervals (default: the scenario's, 250)")
     p.add_argument("--k-jerk", type=float, default=None,
                    help="weight k of u^T u in the cost, eq. (23) (default: the scenario's, the paper's 1e-5)")
+    p.add_argument("--no-cup-payload", action="store_true",
+                   help="leave the cups out of the torque constraint (eq. 29) and tau_ff (default: they load the tray)")
     p.add_argument("--no-level-check", action="store_true",
                    help="skip the level-tray OCP that checks the TOPP-RA baseline")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
@@ -50,7 +52,8 @@ def cmd_plan(args) -> int:
         raise PlanOptionError(f"--intervals must be >= 2, got {args.intervals}")
     nominal = scenario.robot_model()
     model = identified_model(nominal, args.model) if args.model else nominal
-    options = OcpOptions(n_intervals=args.intervals, level_check=not args.no_level_check)
+    options = OcpOptions(n_intervals=args.intervals, level_check=not args.no_level_check,
+                         cup_payload=not args.no_cup_payload)
     traj = plan(scenario, model, options)
     traj.meta["model"] = str(args.model) if args.model else "nominal"
     out = Path(args.out)

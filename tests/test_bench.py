@@ -47,22 +47,22 @@ def test_randomized_variants_are_seeded_and_within_their_spreads(scenario):
     for v in a:
         assert 0.85 <= v.mu_factor <= 1.15 and 0.9 <= v.payload_factor <= 1.1
         assert np.all(np.abs(v.cup_shift_m) <= 0.010)
-        assert np.all((np.array(v.link_mass_factors) >= 0.9) & (np.array(v.link_mass_factors) <= 1.1))
+    assert len({v.truth_seed for v in a}) == 5
     assert draw_variants(BenchConfig(episodes=5, families=("randomized",), seed=8), scenario) != a
 
 
-def test_the_plant_gets_the_scaled_masses_the_planner_the_nominal_ones(scenario, tmp_path):
-    v = Variant("randomized", 0, mu_factor=0.9, cup_shift_m=((0.01, -0.01),) * 4,
-                link_mass_factors=tuple(np.full(8, 1.1)), payload_factor=0.95)  # numpy floats, as drawn
-    known, true = variant_scenarios(scenario, v, tmp_path)
+def test_the_plant_gets_a_random_true_robot_the_planner_the_nominal_one(scenario):
+    v = Variant("randomized", 0, mu_factor=0.9, cup_shift_m=((0.01, -0.01),) * 4, truth_seed=123,
+                payload_factor=np.float64(0.95))  # a numpy float, as drawn
+    known, true = variant_scenarios(scenario, v)
     assert known.cups.mu == pytest.approx(0.9 * scenario.cups.mu) and true.cups.mu == known.cups.mu
     assert np.allclose(np.asarray(known.cups.positions_m)[:, :2] - np.asarray(scenario.cups.positions_m)[:, :2],
                        [0.01, -0.01])
     assert known.cups.mass_kg == scenario.cups.mass_kg and true.cups.mass_kg == pytest.approx(0.95 * 0.15)
-    m_nom, m_known, m_true = (s.robot_model().model for s in (scenario, known, true))
-    for i in range(1, m_nom.njoints):
-        assert m_known.inertias[i].mass == pytest.approx(m_nom.inertias[i].mass)
-        assert m_true.inertias[i].mass == pytest.approx(1.1 * m_nom.inertias[i].mass)
+    assert np.array_equal(known.robot_model().standard_parameters(), true.robot_model().standard_parameters())
+    drawn = scenario.with_random_truth(123).truth
+    assert np.array_equal(true.truth.mass_factors, drawn.mass_factors)
+    assert not np.array_equal(true.truth.mass_factors, known.truth.mass_factors)
 
 
 def test_smooth_cruise_is_rest_to_rest_at_constant_speed():

@@ -3,8 +3,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from waiter_env.control import (CascadedPD, CascadedPDGains, ControlError, FeedForward, default_gains,
-                                feedforward_model, with_cup_payload)
+from waiter_env.control import (DEFAULT_BANDWIDTH_RAD_S, CascadedPD, CascadedPDGains, ControlError, FeedForward,
+                                default_gains, feedforward_model, with_cup_payload)
 from waiter_env.plant import default_start
 
 
@@ -47,7 +47,7 @@ def test_gains_scale_with_inertia_and_refuse_an_unstable_loop(scenario, model):
     q0 = default_start(scenario)
     gains = default_gains(model, q0, scenario.plant.dt_s)
     m_ii = np.diag(pin.crba(model.model, model.data, q0))
-    w = 150.0
+    w = DEFAULT_BANDWIDTH_RAD_S
     assert np.allclose(gains.stiffness_nm_rad, m_ii * w**2)  # critically damped: k = M w^2
     assert np.allclose(gains.kv_nm_s_rad, 2 * m_ii * w)  # d = 2 M w
     too_fast = CascadedPDGains.from_inertia(m_ii, bandwidth_rad_s=3000.0)

@@ -104,7 +104,7 @@ def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
     plan.save(tmp_path / "plan.npz")
     rc = main(["hil", "replay", str(tmp_path / "plan.npz"), "--out", str(tmp_path / "out"),
                "--can-log", str(tmp_path / "out" / "bus.asc"), "--fault", "drop:0x301:0.1-0.1",
-               "--feedforward", "nominal", "--cup-payload"])
+               "--feedforward", "nominal"])
     assert rc == 0
     summary = json.loads((tmp_path / "out" / "hil.json").read_text())
     assert run_json_keys() | {"bus", "frames", "drive_faults"} <= set(summary)

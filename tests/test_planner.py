@@ -5,6 +5,7 @@ import pytest
 import waiter_cli
 from planners.ocp import OcpOptions, PlanningError, WaiterOcp, plan, solve_with_refinement
 from planners.toppra_baseline import plan_level_tray
+from waiter_env.control import with_cup_payload
 from waiter_env.trajectory import Trajectory
 
 FAMILIES = ("joint_velocity", "torque", "non_slip", "acceleration", "jerk")
@@ -52,7 +53,10 @@ def test_trajectory_rest_to_rest_and_consistent(paper_plan, model, scenario, tmp
     from waiter_env.trajectory import rollout
     np.testing.assert_allclose(rollout(x[0], traj.u, np.diff(traj.t_nodes)), x, atol=1e-6)
     k = len(traj.t) // 3
-    np.testing.assert_allclose(traj.tau_ff[k], model.inverse_dynamics(traj.q[k], traj.qd[k], traj.qdd[k]))
+    loaded = with_cup_payload(model, scenario.cups)  # the plan's torques carry the cups (eq. 29)
+    np.testing.assert_allclose(traj.tau_ff[k], loaded.inverse_dynamics(traj.q[k], traj.qd[k], traj.qdd[k]))
+    assert traj.meta["cup_payload"] is True
+    assert np.abs(traj.tau_ff[k] - model.inverse_dynamics(traj.q[k], traj.qd[k], traj.qdd[k])).max() > 1.0
     traj.save(tmp_path / "plan.npz")
     back = Trajectory.load(tmp_path / "plan.npz")
     assert back.meta["t_e"] == pytest.approx(traj.t_e)

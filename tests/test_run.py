@@ -16,29 +16,44 @@ from waiter_env.trajectory import Trajectory
 
 
 
-@pytest.fixture(scope="module")
-def identified(tmp_path_factory) -> Path:
-    """An identified.json made here by a short `waiter identify` (3 SLSQP iterations, one period)."""
-    from waiter_cli import main
-
-    out = tmp_path_factory.mktemp("identified")
-    assert main(["identify", "--out", str(out), "--max-iter", "3", "--periods", "1", "--quiet"]) == 0
-    return out / "identified.json"
-
-
 @functools.lru_cache(maxsize=1)
 def paper_plan() -> Trajectory:
-    """The time-optimal plan of the paper's scenario (planners.ocp, ~10 s), once per session."""
+    """The time-optimal plan of the paper's scenario on the nominal model (~10 s), once per session."""
     ocp = pytest.importorskip("planners.ocp")
     return ocp.plan(load_scenario(), options=ocp.OcpOptions(progress=False))
 
 
-@functools.lru_cache(maxsize=4)
-def paper_run(kind: str, identified_path: Path | None = None, plant_mu: float | None = None):
-    """The paper's plan executed in the plant with feed-forward ``kind``: (trace, summary).
-    ``plant_mu``: the cups' friction in the plant, if not the scenario's."""
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory) -> Path:
+    """An identified.json made here by `waiter identify` on the true plant (the stored excitation,
+    one measured period)."""
+    from waiter_cli import main
+
+    out = tmp_path_factory.mktemp("identified")
+    assert main(["identify", "--out", str(out), "--periods", "1", "--quiet"]) == 0
+    return out / "identified.json"
+
+
+@pytest.fixture(scope="module")
+def identified_plan(identified) -> Trajectory:
+    """The paper's time-optimal plan made on the identified model, the cups as payload (~10 s)."""
+    ocp = pytest.importorskip("planners.ocp")
+    from waiter_env.identified import identified_model
+
     scenario = load_scenario()
-    plan = paper_plan()
+    return ocp.plan(scenario, identified_model(scenario.robot_model(), identified), ocp.OcpOptions(progress=False))
+
+
+@pytest.fixture(scope="module")
+def runs(identified_plan, identified):
+    """The plan executed in the true plant with each feed-forward: {kind: (trace, summary)}."""
+    return {kind: paper_run(identified_plan, kind, identified) for kind in ("identified", "nominal", "none")}
+
+
+def paper_run(plan: Trajectory, kind: str, identified_path: Path | None = None, plant_mu: float | None = None):
+    """``plan`` executed in the plant with feed-forward ``kind``, the cups as payload: (trace,
+    summary). ``plant_mu``: the cups' friction in the plant, if not the scenario's."""
+    scenario = load_scenario()
     model = feedforward_model(scenario.robot_model(), kind, identified_path, cups=scenario.cups)
     plant_scenario = scenario if plant_mu is None else scenario.replace(cups__mu=plant_mu)
     with SimBackend(plant_scenario, q0=plan.q[0]) as backend:
@@ -46,36 +61,42 @@ def paper_run(kind: str, identified_path: Path | None = None, plant_mu: float | 
     return trace, trace.summary(scenario.limits.tau_max_nm)
 
 
-def test_paper_plan_with_feedforward_tracks_within_a_milliradian_below_the_torque_limit():
-    trace, summary = paper_run("nominal")
-    assert max(summary["max_tracking_error_rad"]) < 1e-3
-    assert summary["torque_within_limit"] and summary["saturated_steps"] == 0
-    assert max(summary["max_torque_ratio"]) > 0.4  # the plan does load the arm
-    assert max(summary["max_cup_slip_m"]) < 1e-3
+def test_fig13_identified_feedforward_tracks_within_1e4_rad_and_beats_nominal_and_pd(runs):
+    """Fig. 13 on the true robot: identified FF + PD <= 1e-4 rad, the nominal model's FF at least
+    3x worse, PD alone at least 10x worse; the cups stick in the identified run."""
+    worst = {kind: max(summary["max_tracking_error_rad"]) for kind, (_, summary) in runs.items()}
+    assert worst["identified"] <= 1e-4, worst
+    assert worst["nominal"] >= 3 * worst["identified"], worst
+    assert worst["none"] >= 10 * worst["identified"], worst
+    assert max(runs["identified"][1]["max_cup_slip_m"]) < 1e-3
 
 
-def test_paper_plan_with_identified_feedforward_tracks_within_a_milliradian(identified):
-    _, summary = paper_run("identified", identified)
-    assert max(summary["max_tracking_error_rad"]) < 1e-3
-    assert summary["torque_within_limit"]
-    assert max(summary["max_cup_slip_m"]) < 1e-3
+def test_plan_on_the_identified_model_holds_on_the_true_robot(identified_plan, runs):
+    """The torques the true robot (plant.urdf + cups) needs for the plan stay within Table 3, and
+    no run saturates a step."""
+    from waiter_env.run_cli import torques_on_true_robot
+
+    true = torques_on_true_robot(identified_plan, load_scenario())
+    assert true["within_limits"] and max(true["max_torque_ratio"]) > 0.4, true
+    for kind, (_, summary) in runs.items():
+        assert summary["saturated_steps"] == 0 and summary["torque_within_limit"], kind
 
 
-def test_pd_alone_tracks_at_least_five_times_worse():
-    """Sect. 2.2: PD-joint control alone cannot track the demanding trajectory."""
-    _, ff = paper_run("nominal")
-    _, pd = paper_run("none")
-    assert max(pd["max_tracking_error_rad"]) >= 5 * max(ff["max_tracking_error_rad"])
-    assert max(pd["rms_tracking_error_rad"]) >= 5 * max(ff["rms_tracking_error_rad"])
+def test_slip_is_in_the_tray_plane_and_sink_is_separate(runs):
+    """The contact settles some micrometres along -z of E; that is not slip."""
+    trace, summary = runs["identified"]
+    sink = np.array(summary["max_cup_sink_m"])
+    assert np.all(sink > 1e-7) and np.all(sink < 1e-4)
+    in_plane = np.linalg.norm(trace.cups_E[:, :, :2] - trace.cups_E[:1, :, :2], axis=2)
+    np.testing.assert_allclose(trace.cup_slip_m, in_plane, atol=1e-12)
 
 
-def test_the_cups_hold_only_by_the_friction_the_plan_counted_on():
+def test_the_cups_hold_only_by_the_friction_the_plan_counted_on(identified_plan, identified, runs):
     """The plan keeps the cups within 0.9 mu = 0.306 all along. On a tray with mu = 0.30, just
     below that, the same motion slides them by millimetres; with the scenario's 0.34 they stick."""
-    _, sticking = paper_run("nominal")
-    _, slicker = paper_run("nominal", plant_mu=0.30)
-    assert max(sticking["max_cup_slip_m"]) < 1e-3
-    assert max(slicker["max_cup_slip_m"]) > 5e-3
+    _, slicker = paper_run(identified_plan, "identified", identified, plant_mu=0.30)
+    assert max(runs["identified"][1]["max_cup_slip_m"]) < 1e-3
+    assert max(slicker["max_cup_slip_m"]) > 2e-3
 
 
 def small_plan_file(tmp_path, scenario, model):

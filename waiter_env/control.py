@@ -20,7 +20,11 @@ import pinocchio as pin
 from .errors import WaiterError
 from .model import RobotModel
 
-DEFAULT_BANDWIDTH_RAD_S = 150.0
+# A position loop of 150 1/s inside a velocity loop of 600 rad/s (95 Hz), which a servo drive with a
+# 400 us cycle reaches (kv dt / M_ii = 0.24, far from the stability bound 2). Joint 6 carries only
+# the tray (M_66 about 0.05 kg m^2): at half this bandwidth every 0.05 N m of feed-forward error,
+# a good identification's residual, costs it 0.2 mrad of tracking.
+DEFAULT_BANDWIDTH_RAD_S = 300.0
 DEFAULT_DAMPING = 1.0
 FEEDFORWARD_KINDS = ("identified", "nominal", "none")
 
@@ -110,7 +114,8 @@ class CascadedPDGains:
 
 
 def default_gains(model: RobotModel, q0, dt_s: float) -> CascadedPDGains:
-    """The defaults: bandwidth 150 rad/s, critically damped, at the inertia of q0; checked at dt_s."""
+    """The defaults: bandwidth DEFAULT_BANDWIDTH_RAD_S, critically damped, at the inertia of q0;
+    checked at dt_s."""
     gains = CascadedPDGains.for_model(model, q0)
     gains.check_stable(dt_s)
     return gains

@@ -25,7 +25,8 @@ class RunTrace:
         q, qd: (N, 6) measured joints rad, rad/s. q_ref: (N, 6) the reference rad.
         tau, tau_ff: (N, 6) applied and feed-forward torques N m during [t_i, t_i + dt].
         cups_E: (N, n_cups, 3) cup positions in the tray frame E, m.
-        cup_slip_m: (N, n_cups) displacement of each cup in E since the start, m.
+        cup_slip_m: (N, n_cups) each cup's slip since the start, in the tray's plane (E's x-y), m.
+            Its vertical settling into the contact is ``cup_sink_m``, from ``cups_E``.
         saturated: (N,) bool, a joint's command was cut at tau_max during that step.
         t_e: the plan's duration, s; wall_s: wall time of the run, s.
     """
@@ -42,6 +43,11 @@ class RunTrace:
     t_e: float
     wall_s: float = 0.0
     info: dict = field(default_factory=dict)
+
+    @property
+    def cup_sink_m(self) -> np.ndarray:
+        """(N, n_cups) each cup's settling along -z of E since the start, m (down positive)."""
+        return self.cups_E[:1, :, 2] - self.cups_E[:, :, 2]
 
     @property
     def tracking_error_rad(self) -> np.ndarray:
@@ -64,6 +70,7 @@ class RunTrace:
                 "rms_tracking_error_rad": np.sqrt(np.mean(self.tracking_error_rad**2, axis=0)).tolist(),
                 "max_cup_slip_m": self.cup_slip_m.max(axis=0).tolist(),
                 "final_cup_slip_m": self.cup_slip_m[-1].tolist(),
+                "max_cup_sink_m": np.abs(self.cup_sink_m).max(axis=0).tolist(),
                 "saturated_steps": int(np.count_nonzero(self.saturated)),
                 "max_torque_ratio": tau_ratio.tolist(),
                 "torque_within_limit": bool(np.all(tau_ratio <= 1.0) and not self.saturated.any()),
