@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quick", action="store_true", help="smaller settings, a run of a few minutes")
     demo.add_argument("--logs", default="logs", help="parent folder of the run folder (default logs)")
     demo.add_argument("--scenario", default=None, help="scenario TOML (default: the paper's)")
+    demo.add_argument("--truth-seed", type=int, default=None, metavar="N",
+                      help="simulate a seeded random true robot instead of the scenario's [truth] "
+                           "(identification, run and HIL all see the same plant)")
     demo.set_defaults(func=cmd_demo)
     register(sub)
     register_modules(sub, COMMAND_MODULES)
@@ -43,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_demo(args) -> int:
     from waiter_demo import run_demo
 
-    _, code = run_demo(args.logs, quick=args.quick, scenario=args.scenario)
+    _, code = run_demo(args.logs, quick=args.quick, scenario=args.scenario, truth_seed=args.truth_seed)
     return code
 
 

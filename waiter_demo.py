@@ -39,19 +39,25 @@ class DemoSettings:
 
 
 FULL = DemoSettings()
-QUICK = DemoSettings(identify=("--max-iter", "3", "--periods", "1", "--quiet"),
+QUICK = DemoSettings(identify=("--periods", "1", "--quiet"),
                      plan=("--intervals", "120", "--no-level-check"),
                      gif_every_steps=8, gif_size=(320, 240))
 
 
-def run_demo(logs_dir: str | Path = "logs", quick: bool = False, scenario: str | None = None) -> tuple[Path, int]:
-    """Run every stage into a new ``logs_dir/<timestamp>``; returns (folder, exit code)."""
+def run_demo(logs_dir: str | Path = "logs", quick: bool = False, scenario: str | None = None,
+             truth_seed: int | None = None) -> tuple[Path, int]:
+    """Run every stage into a new ``logs_dir/<timestamp>``; returns (folder, exit code).
+
+    ``truth_seed`` makes the plant a seeded random true robot (``--truth-seed``) in every stage.
+    """
+    if truth_seed is not None and truth_seed < 0:
+        raise StageError(f"--truth-seed must be >= 0, got {truth_seed}")
     settings = QUICK if quick else FULL
     final = _new_run_dir(Path(logs_dir))
     work = final.with_name(final.name + ".partial")
     work.mkdir(parents=True)
     try:
-        code = _stages(work, settings, scenario)
+        code = _stages(work, settings, scenario, truth_seed)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
@@ -59,19 +65,20 @@ def run_demo(logs_dir: str | Path = "logs", quick: bool = False, scenario: str |
     return final, code
 
 
-def _stages(d: Path, s: DemoSettings, scenario: str | None) -> int:
+def _stages(d: Path, s: DemoSettings, scenario: str | None, truth_seed: int | None) -> int:
     scen = ["--scenario", scenario] if scenario else []
+    truth = ["--truth-seed", str(truth_seed)] if truth_seed is not None else []
     ident = d / "identification" / "identified.json"
     plan = d / "plan" / "plan.npz"
     stages = [
-        ("identify", ["identify", "--out", str(ident.parent), *scen, *s.identify]),
+        ("identify", ["identify", "--out", str(ident.parent), *scen, *truth, *s.identify]),
         ("plan", ["plan", "--model", str(ident), "--out", str(plan.parent), *scen, *s.plan]),
         ("plan, light jerk weight", ["plan", "--model", str(ident), "--out", str(d / "plan_light_k"),
                                      "--k-jerk", str(K_JERK_TIME_OPTIMAL), "--no-level-check", "--no-plots",
                                      *scen, *s.plan]),
-        ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen]),
+        ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen, *truth]),
         ("hil", ["hil", "replay", str(plan), "--feedforward", "identified", "--model", str(ident),
-                 "--cup-payload", "--out", str(d / "hil"), *scen]),
+                 "--out", str(d / "hil"), *scen, *truth]),
     ]
     failed = []
     bar = tqdm(stages, desc="waiter demo", unit="stage", position=0)
@@ -133,6 +140,60 @@ def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> N
         iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=40 * s.gif_every_steps, loop=0)
 
 
+PLOT_SECTIONS = {  # top folder (prefix) or "compare": report heading, in report order
+    "identification": "Identification (Sect. 2.1)", "plan": "Plan (Sect. 3)",
+    "run": "Execution in the plant (Figs. 12-13)", "compare": "Feed-forward compared (Fig. 13)",
+    "hil": "HIL replay through the CAN / CiA 402 harness",
+}
+PLOT_CAPTIONS = {  # file stem: caption, in report order within a folder; {kind} is the run's feed-forward
+    "identification": "Fig. 2: measured, identified and nominal-model torques on the verification run, "
+                      "with the residuals measured minus identified and measured minus nominal",
+    "identification_residuals": "Fig. 2, residuals: measured minus identified torque, each joint on its own scale",
+    "plan_velocities": "Fig. 4: joint velocities over their limits",
+    "plan_torques": "Fig. 5: planned motor torques over their limits",
+    "plan_cups": "Figs. 6-9: the cups' tangential acceleration against the friction limit",
+    "plan_path_wrist": "Fig. 10: path parameter and wrist angles",
+    "plan_tilt": "tilt of the tray and the cups' speed and acceleration",
+    "run_torques": "Fig. 12, {kind}: applied and feed-forward motor torques, and the PD share",
+    "run_tracking_error": "Fig. 13, {kind}: joint tracking errors",
+    "run_slip": "cup slip on the tray, {kind}",
+    "compare_tracking_error": "Fig. 13 compared: |tracking error| per joint with identified feed-forward, "
+                              "nominal feed-forward and PD alone (log scale)",
+}
+RUN_KINDS = {"identified": "identified feed-forward", "nominal": "nominal feed-forward", "none": "PD alone"}
+
+
+def find_plots(d: Path, main_kind: str | None = None) -> list[tuple[str, str, str]]:
+    """Every PNG under the run folder ``d`` as (section, path relative to d, caption), in report
+    order; ``main_kind`` is the feed-forward of the run written to ``d/run`` itself."""
+    rels = [p.relative_to(d) for p in d.rglob("*.png")]
+    rels = [r for r in rels if not any(part.startswith(".") for part in r.parts)]  # atomic writes in flight
+    return [(_plot_section(r), r.as_posix(), _plot_caption(r, main_kind)) for r in sorted(rels, key=_plot_key)]
+
+
+def _plot_section(rel: Path) -> str:
+    if rel.stem.startswith("compare"):
+        return "compare"
+    folder = rel.parts[0] if len(rel.parts) > 1 else ""
+    return next((s for s in PLOT_SECTIONS if folder.startswith(s)), "other")
+
+
+def _plot_key(rel: Path) -> tuple:
+    sections, stems = list(PLOT_SECTIONS), list(PLOT_CAPTIONS)
+    section = _plot_section(rel)
+    return (sections.index(section) if section in sections else len(sections), rel.parent.as_posix(),
+            stems.index(rel.stem) if rel.stem in stems else len(stems), rel.name)
+
+
+def _plot_caption(rel: Path, main_kind: str | None) -> str:
+    if rel.parts[0] == "run":
+        kind = rel.parts[1] if len(rel.parts) > 2 else main_kind or "run"
+    else:
+        kind = rel.parent.as_posix()
+    text = PLOT_CAPTIONS.get(rel.stem, rel.stem.replace("_", " "))
+    return text.replace("{kind}", RUN_KINDS.get(kind, kind))
+
+
 def collect_figures(d: Path) -> dict:
     """The headline figures of a run folder, read from the stages' JSON files."""
     load = lambda p: json.loads(p.read_text()) if p.is_file() else {}
@@ -159,6 +220,7 @@ def collect_figures(d: Path) -> dict:
         "hil_faults": len(hil.get("drive_faults", [])) if hil else None,
         "bus_load": hil.get("bus", {}).get("load", {}),
         "compare": compare,
+        "plots": find_plots(d, run.get("feedforward")),
     }
 
 
@@ -216,7 +278,16 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
     lines += ["", f"HIL (lock-step, CiA 402 drives on a virtual CAN bus): max tracking error "
               f"{fmt(f['hil_track_rad'], '.2e')} rad, drive faults: {f['hil_faults']}.", "",
               "## Plots", "", "![robot carrying the cups](waiter.gif)", ""]
-    lines += [f"![{p}]({p})" for p in ("identification/identification.png", "plan/plan_velocities.png",
-                                         "plan/plan_torques.png", "plan/plan_cups.png", "plan/plan_path_wrist.png",
-                                         "run/run_torques.png", "run/run_tracking_error.png")]
+    lines += _plots_markdown(f["plots"])
     return "\n".join(lines) + "\n"
+
+
+def _plots_markdown(plots: list[tuple[str, str, str]]) -> list[str]:
+    """Markdown lines embedding each (section, path, caption) of ``find_plots``, under section headings."""
+    lines, section = [], None
+    for sec, path, caption in plots:
+        if sec != section:
+            section = sec
+            lines += [f"### {PLOT_SECTIONS.get(sec, 'Other plots')}", ""]
+        lines += [f"![{caption}]({path})", "", f"*{caption}* (`{path}`)", ""]
+    return lines

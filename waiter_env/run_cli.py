@@ -7,17 +7,30 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json, write_npz
-from .control import CascadedPDGains, ControlError, FeedForward, feedforward_model
+from .cli import with_truth_seed
+from .control import CascadedPDGains, ControlError, FeedForward, feedforward_model, with_cup_payload
 from .protocols import make_backend
 from .run import execute_plan
-from .run_plots import plot_slip, plot_torques, plot_tracking_error
+from .run_plots import plot_compare_tracking_error, plot_slip, plot_torques, plot_tracking_error
 from .scenario import Scenario, load_scenario
 from .trajectory import Trajectory
+from .truth import true_robot_model
 
 
 def plan_scenario(plan: Trajectory, override: str | None) -> Scenario:
     """The scenario to run in: --scenario, else the plan's sidecar, else the paper's."""
     return load_scenario(override) if override is not None else plan.scenario()
+
+
+def torques_on_true_robot(plan: Trajectory, scenario: Scenario) -> dict:
+    """What the plan really asks of the simulated robot: inverse dynamics of plant.urdf (truth
+    applied, true friction) carrying the cups, on the plan's grid, against the full Table 3 limits.
+    A judge's figure: the planner never sees this model."""
+    true = with_cup_payload(true_robot_model(scenario), scenario.cups)
+    tau = true.inverse_dynamics(plan.q, plan.qd, plan.qdd)
+    ratio = np.abs(tau).max(axis=0) / np.asarray(scenario.limits.tau_max_nm, float)
+    return {"max_torque_ratio": ratio.tolist(), "within_limits": bool(np.all(ratio <= 1.0)),
+            "model": "plant.urdf with the true friction and the cups as a rigid payload"}
 
 
 def run_one(plan: Trajectory, scenario: Scenario, kind: str, args, out: Path) -> dict:
@@ -42,6 +55,9 @@ def run_one(plan: Trajectory, scenario: Scenario, kind: str, args, out: Path) ->
                "backend": args.backend, "scenario": scenario.source, "settle_s": args.settle,
                **trace.summary(tau_max), "backend_info": trace.info}
     write_npz(out / "run_trace.npz", **trace.arrays())
+    summary["plant_urdf"] = str(scenario.write_plant_urdf(out))
+    summary["truth"] = scenario.truth_report()
+    summary["plan_on_true_robot"] = torques_on_true_robot(plan, scenario)
     write_json(out / "run.json", summary)
     label = {"identified": "identified feed-forward", "nominal": "nominal feed-forward", "none": "PD alone"}[kind]
     plot_torques(trace, tau_max, out / "run_torques.png",
@@ -53,7 +69,7 @@ def run_one(plan: Trajectory, scenario: Scenario, kind: str, args, out: Path) ->
 
 def run_command(args) -> int:
     plan = Trajectory.load(args.plan)
-    scenario = plan_scenario(plan, args.scenario)
+    scenario = with_truth_seed(plan_scenario(plan, args.scenario), args)
     kind = args.feedforward or ("identified" if args.model is not None else "nominal")
     results = {kind: run_one(plan, scenario, kind, args, Path(args.out))}
     if args.compare:
@@ -61,6 +77,9 @@ def run_command(args) -> int:
         for other in others:
             results[other] = run_one(plan, scenario, other, args, Path(args.out) / other)
         write_json(Path(args.out) / "compare.json", {k: _headline(v) for k, v in results.items()})
+        dirs = {k: Path(args.out) if k == kind else Path(args.out) / k for k in results}
+        plot_compare_tracking_error(dirs, Path(args.out) / "compare_tracking_error.png",
+                                    f"joint tracking errors of {Path(args.plan).name} on the {args.backend} backend")
     for k, v in results.items():
         print(json.dumps({"feedforward": k, **_headline(v)}))
     return 0
