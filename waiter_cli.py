@@ -29,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "replay it through the CAN/CiA 402 harness, compare with TOPP-RA, and write "
                     "logs/<timestamp>/ with report.md, the plots and an animated GIF.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  waiter demo            # the full run (several minutes)\n"
-               "  waiter demo --quick    # smaller settings, under 3 minutes")
-    demo.add_argument("--quick", action="store_true", help="smaller settings, a run of a few minutes")
+        epilog="examples:\n  waiter demo            # the full run (about a minute)\n"
+               "  waiter demo --quick    # smaller settings, about half a minute")
+    demo.add_argument("--quick", action="store_true", help="smaller settings, about half a minute")
     demo.add_argument("--logs", default="logs", help="parent folder of the run folder (default logs)")
     demo.add_argument("--scenario", default=None, help="scenario TOML (default: the paper's)")
     demo.add_argument("--truth-seed", type=int, default=None, metavar="N",

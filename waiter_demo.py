@@ -221,6 +221,10 @@ def collect_figures(d: Path) -> dict:
         "bus_load": hil.get("bus", {}).get("load", {}),
         "compare": compare,
         "plots": find_plots(d, run.get("feedforward")),
+        "truth": run.get("truth") or ident.get("truth") or {},
+        "base_param_error": ident.get("verification", {}).get("base_param_error", {}),
+        "excitation_source": ident.get("excitation", {}).get("source", {}),
+        "plan_on_true_robot": run.get("plan_on_true_robot", {}),
     }
 
 
@@ -248,12 +252,13 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
     ]
     lines = ["# waiter demo report", ""]
     if quick:
-        lines += ["*Quick run (`waiter demo --quick`): fewer SLSQP iterations, one measured period, "
-                  "120 shooting intervals. The full run is `waiter demo`.*", ""]
+        lines += ["*Quick run (`waiter demo --quick`): one measured identification period, 120 shooting "
+                  "intervals, no level-tray OCP. The full run is `waiter demo`.*", ""]
     if failed:
         lines += [f"**Stages whose checks failed: {', '.join(failed)}** (their outputs are kept).", ""]
     lines += ["| | paper | ours |", "|---|---|---|"]
     lines += [f"| {name} | {paper} | {ours} |" for name, paper, ours in rows]
+    lines += _truth_markdown(f)
     lines += ["", "## Time gained by tilting", "",
               f"- TOPP-RA with the tray held level: t_e = {fmt(f['toppra_t_e_s'], '.3f')} s"
               + (f"; our OCP with the tilt held level: {fmt(f['level_ocp_t_e_s'], '.3f')} s" if f["level_ocp_t_e_s"] else ""),
@@ -280,6 +285,37 @@ def report_markdown(f: dict, failed: list[str], quick: bool) -> str:
               "## Plots", "", "![robot carrying the cups](waiter.gif)", ""]
     lines += _plots_markdown(f["plots"])
     return "\n".join(lines) + "\n"
+
+
+def _truth_markdown(f: dict) -> list[str]:
+    """What robot the plant simulated, and how the identification and the plan fared on it."""
+    truth, bp = f["truth"], f["base_param_error"]
+    if not truth:
+        return []
+    spec = truth.get("spec", {})
+    masses = ", ".join(f"{m:.2f}" for m in spec.get("mass_factors", []))
+    fric = ", ".join(f"{a:.1f}/{b:.1f}" for a, b in zip(spec.get("viscous_factors", []), spec.get("coulomb_factors", [])))
+    source = f["excitation_source"]
+    how = ("loaded from the stored result " + str(source.get("asset", "")) + " (the same SLSQP result, "
+           "`waiter identify --optimize-excitation` re-optimizes)") if source.get("kind") == "stored" else \
+        "optimized in this run (SLSQP)"
+    lines = ["", "## The robot the plant simulated", "",
+             f"- The plant is the true robot (`plant.urdf` in each stage's folder), not the nominal model: "
+             f"{'the nominal robot' if truth.get('nominal') else truth.get('source', '')}. Link masses x ({masses}); "
+             f"friction viscous/Coulomb x ({fric}); tray payload {spec.get('payload_mass_kg', 0):.2f} kg. "
+             "The planner, the controllers and the identification never see it.",
+             f"- Identification against it: RMS torque error / Q_max identified "
+             + " ".join(f"{100 * e:.2f}" for e in f["ident_rel_rms"] or []) + " %, nominal model "
+             + " ".join(f"{100 * e:.2f}" for e in f["ident_rel_rms_nominal"] or []) + " %.",
+             f"- Base parameters: the {len(bp.get('significant', []))} that carry >= 1 % of a joint's Q_max are within "
+             f"{100 * bp.get('max_abs_rel_error_significant', float('nan')):.1f} % of the truth's.",
+             f"- Excitation: {how}."]
+    true = f["plan_on_true_robot"]
+    if true:
+        lines.append("- The plan on the true robot with its cups: torque / Q_max "
+                     + " ".join(f"{r:.2f}" for r in true["max_torque_ratio"])
+                     + (" (within Table 3)" if true["within_limits"] else " (**beyond Table 3**)") + ".")
+    return lines
 
 
 def _plots_markdown(plots: list[tuple[str, str, str]]) -> list[str]:
