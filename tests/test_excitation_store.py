@@ -9,7 +9,6 @@ import pytest
 
 from planners.identification import excitation_store as store
 from planners.identification.base_parameters import find_base_parameters
-from planners.identification.clearance import Clearance
 from planners.identification.errors import IdentificationError
 from planners.identification.excitation import (ConditionObjective, ExcitationConfig, ExcitationLimits,
                                                 _Epigraph, optimize_excitation)
@@ -21,12 +20,6 @@ PAPER = IdentifyConfig()
 @pytest.fixture(scope="module")
 def base(model):
     return find_base_parameters(model, PAPER.base_samples, PAPER.seed)
-
-
-@pytest.fixture(scope="module")
-def clearance(scenario):
-    with Clearance(scenario) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from planners.identification.base_parameters import find_base_parameters, random_states
-from planners.identification.clearance import Clearance
 from planners.identification.errors import IdentificationError
 from planners.identification.estimation import weighted_least_squares
 from planners.identification.excitation import (ConditionObjective, ExcitationConfig, ExcitationLimits,
@@ -27,12 +26,6 @@ SMALL = ExcitationConfig(n_objective=100, n_constraint=80, n_clearance=40, n_che
 @pytest.fixture(scope="module")
 def base(model):
     return find_base_parameters(model)
-
-
-@pytest.fixture(scope="module")
-def clearance(scenario):
-    with Clearance(scenario) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
