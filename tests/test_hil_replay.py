@@ -109,6 +109,9 @@ def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
     summary = json.loads((tmp_path / "out" / "hil.json").read_text())
     assert run_json_keys() | {"bus", "frames", "drive_faults"} <= set(summary)
     assert summary["faults_injected"] == {"drop": 1}
+    assert summary["truth"]["links"]["tray"]["mass_kg"] == pytest.approx(1.5 + scenario.truth.payload_mass_kg)
+    assert (tmp_path / "out" / "plant.urdf").read_text() == scenario.plant_urdf_text()
+    assert len(summary["max_cup_sink_m"]) == 0 or min(summary["max_cup_sink_m"]) >= 0
     frames = list(can.LogReader(str(tmp_path / "out" / "bus.asc")))
     assert len(frames) == summary["frames"]["on_wire"]
     assert np.load(tmp_path / "out" / "hil_trace.npz")["q"].shape == (summary["steps"], 6)

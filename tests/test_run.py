@@ -96,7 +96,7 @@ def test_the_cups_hold_only_by_the_friction_the_plan_counted_on(identified_plan,
     below that, the same motion slides them by millimetres; with the scenario's 0.34 they stick."""
     _, slicker = paper_run(identified_plan, "identified", identified, plant_mu=0.30)
     assert max(runs["identified"][1]["max_cup_slip_m"]) < 1e-3
-    assert max(slicker["max_cup_slip_m"]) > 2e-3
+    assert max(slicker["max_cup_slip_m"]) > 5e-3
 
 
 def small_plan_file(tmp_path, scenario, model):
@@ -119,6 +119,9 @@ def test_waiter_run_writes_trace_summary_and_plots(tmp_path, scenario, model):
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "run.json").read_text())
     assert summary["feedforward"] == "nominal"
+    assert summary["truth"]["spec"]["payload_mass_kg"] == scenario.truth.payload_mass_kg
+    assert (out / "plant.urdf").read_text() == scenario.plant_urdf_text()
+    assert summary["plan_on_true_robot"]["within_limits"]
     assert len(summary["max_tracking_error_rad"]) == 6 and len(summary["max_cup_slip_m"]) == 4
     assert max(summary["max_tracking_error_rad"]) < 1e-3 and summary["saturated_steps"] == 0
     with np.load(out / "run_trace.npz") as trace:

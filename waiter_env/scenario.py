@@ -1,4 +1,5 @@
-"""The scenario: path, cups, limits, joint friction, OCP and plant settings (one TOML file).
+"""The scenario: path, cups, limits, joint friction, OCP and plant settings, and the plant's true
+robot (``[truth]``, ``truth.py``), in one TOML file.
 
 ``load_scenario`` validates everything and raises a one-line ``ScenarioError`` that names the
 field and the value: an unknown key, a wrong shape, a non-finite number, mu <= 0, a cup whose
