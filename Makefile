@@ -1,4 +1,5 @@
-# make test: create .venv if missing, install the project with its test tools, run pytest.
+# make test: create .venv if missing, install the project with its extras rl and test at the
+# versions of constraints.txt, run pytest.
 # make demo: the same set-up, then the main job (`waiter demo`).
 PYTHON ?= python3
 VENV ?= .venv
@@ -7,12 +8,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test demo bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first and pinned: 2.13.0's CPU build lies on this machine's disk
-	$(PY) -m pip install -q "torch==2.13.0"
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -c constraints.txt "torch==2.13.0"
+	# exact versions from constraints.txt; the extras: rl (torch, SB3) and test
+	$(PY) -m pip install -q -c constraints.txt -e ".[test,rl]"
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -4,12 +4,16 @@ identify -> plan on the identified model -> execute in the plant -> replay throu
 harness -> compare with TOPP-RA (inside the plan) -> report.md, plots and an animated GIF.
 Each stage is the subcommand a user would run, with the same outputs. The run folder is built as
 ``logs/<timestamp>.partial`` and renamed to ``logs/<timestamp>`` only when complete, so no run
-overwrites another and an interrupted one never looks whole.
+overwrites another and an interrupted one never looks whole. The stages run inside the run folder
+and are given paths relative to it, so every path they save in their JSON files or print is
+relative to the run folder and still right after the rename.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,8 +38,8 @@ class DemoSettings:
 
     identify: tuple[str, ...] = ()
     plan: tuple[str, ...] = ()
-    gif_every_steps: int = 4  # env control steps (10 ms) between GIF frames
-    gif_size: tuple[int, int] = (400, 300)
+    gif_every_steps: int = 4  # env control steps (10 ms) between GIF frames: 25 frames per s, played in real time
+    gif_size: tuple[int, int] = (560, 420)
 
 
 FULL = DemoSettings()
@@ -44,63 +48,64 @@ QUICK = DemoSettings(identify=("--periods", "1", "--quiet"),
                      gif_every_steps=8, gif_size=(320, 240))
 
 
-def run_demo(logs_dir: str | Path = "logs", quick: bool = False, scenario: str | None = None,
-             truth_seed: int | None = None) -> tuple[Path, int]:
-    """Run every stage into a new ``logs_dir/<timestamp>``; returns (folder, exit code).
+def run_demo(out_dir: str | Path = "logs", quick: bool = False, scenario: str | None = None,
+             truth_seed: int | None = None, *, cli: Callable[[list[str]], int]) -> tuple[Path, int]:
+    """Run every stage into a new ``out_dir/<timestamp>``; returns (folder, exit code).
 
+    ``cli`` runs one stage's command line and returns its exit code (``waiter_cli.main``).
     ``truth_seed`` makes the plant a seeded random true robot (``--truth-seed``) in every stage.
     """
     if truth_seed is not None and truth_seed < 0:
         raise StageError(f"--truth-seed must be >= 0, got {truth_seed}")
     settings = QUICK if quick else FULL
-    final = _new_run_dir(Path(logs_dir))
+    final = _new_run_dir(Path(out_dir).resolve())
     work = final.with_name(final.name + ".partial")
     work.mkdir(parents=True)
+    scenario = None if scenario is None else str(Path(scenario).resolve())  # the stages run in `work`
+    print(f"waiter demo: run folder {final}; the stages' paths are relative to it")
     try:
-        code = _stages(work, settings, scenario, truth_seed)
+        with contextlib.chdir(work):
+            code = _stages(work, settings, scenario, truth_seed, cli)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
     work.rename(final)
+    print(f"report: {final / 'report.md'}")
     return final, code
 
 
-def _stages(d: Path, s: DemoSettings, scenario: str | None, truth_seed: int | None) -> int:
+def _stages(d: Path, s: DemoSettings, scenario: str | None, truth_seed: int | None,
+            cli: Callable[[list[str]], int]) -> int:
+    """The stages, run with the working directory ``d`` and paths relative to it."""
     scen = ["--scenario", scenario] if scenario else []
     truth = ["--truth-seed", str(truth_seed)] if truth_seed is not None else []
-    ident = d / "identification" / "identified.json"
-    plan = d / "plan" / "plan.npz"
+    ident = Path("identification") / "identified.json"
+    plan = Path("plan") / "plan.npz"
     stages = [
         ("identify", ["identify", "--out", str(ident.parent), *scen, *truth, *s.identify]),
         ("plan", ["plan", "--model", str(ident), "--out", str(plan.parent), *scen, *s.plan]),
-        ("plan, light jerk weight", ["plan", "--model", str(ident), "--out", str(d / "plan_light_k"),
-                                     "--k-jerk", str(K_JERK_TIME_OPTIMAL), "--no-level-check", "--no-plots",
+        ("plan, light jerk weight", ["plan", "--model", str(ident), "--out", "plan_light_k",
+                                     "--k-jerk", str(K_JERK_TIME_OPTIMAL), "--no-level-check",
                                      *scen, *s.plan]),
-        ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", str(d / "run"), *scen, *truth]),
+        ("run", ["run", str(plan), "--model", str(ident), "--compare", "--out", "run", *scen, *truth]),
         ("hil", ["hil", "replay", str(plan), "--feedforward", "identified", "--model", str(ident),
-                 "--out", str(d / "hil"), *scen, *truth]),
+                 "--compare-run", "run", "--out", "hil", *scen, *truth]),
     ]
     failed = []
     bar = tqdm(stages, desc="waiter demo", unit="stage", position=0)
     for name, argv in bar:
         bar.set_postfix_str(name)
-        code = _call(argv)
+        code = cli(argv)
         if code == 2:
             raise StageError(f"stage {name!r} stopped on bad input (see the message above)")
         if code:
             failed.append(name)
     bar.set_postfix_str("gif")
-    make_gif(plan, ident, d / "waiter.gif", s)
+    make_gif(d / plan, d / ident, d / "waiter.gif", s)
     figures = collect_figures(d)
     with atomic_path(d / "report.md") as tmp:
         tmp.write_text(report_markdown(figures, failed, s is QUICK))
-    print(f"report: {d.with_name(d.name.removesuffix('.partial')) / 'report.md'}")
     return 1 if failed else 0
-
-
-def _call(argv: list[str]) -> int:
-    from waiter_cli import main
-    return main(argv)
 
 
 def _new_run_dir(logs: Path) -> Path:
@@ -111,33 +116,16 @@ def _new_run_dir(logs: Path) -> Path:
     return path
 
 
-def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> None:
-    """Animated GIF of the robot carrying the cups: the plan played in WaiterEnv, rgb_array frames."""
-    import imageio.v3 as iio
-
-    from planners.policies import PlannedTrajectoryPolicy
-    from waiter_env.env import EnvConfig, WaiterEnv
+def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> list[int]:
+    """Animated GIF of the robot carrying the cups (``waiter_env.run_gif``): the plan played in
+    WaiterEnv with the identified feed-forward, a camera that follows the tray, the clock and the
+    wrist path drawn, in real time. Returns the frame durations in ms."""
+    from waiter_env.run_gif import GifConfig, make_plan_gif
     from waiter_env.trajectory import Trajectory
 
-    plan = Trajectory.load(plan_path)
-    config = EnvConfig(render_size=s.gif_size, feedforward="identified", identified_path=str(identified))
-    env = WaiterEnv(plan.scenario(), render_mode="rgb_array", config=config)
-    policy = PlannedTrajectoryPolicy(plan, env.control_dt_s, scenario=env.scenario)
-    frames = []
-    try:
-        obs, _ = env.reset(seed=0, options=policy.reset_options())
-        frames.append(env.render())
-        steps = int(np.ceil(plan.t_e / env.control_dt_s)) + 20
-        for k in tqdm(range(steps), desc="GIF frames", unit="step", leave=False):
-            obs, _, terminated, truncated, _ = env.step(policy.act(obs))
-            if k % s.gif_every_steps == 0 or terminated or truncated:
-                frames.append(env.render())
-            if terminated or truncated:
-                break
-    finally:
-        env.close()
-    with atomic_path(out) as tmp:
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=40 * s.gif_every_steps, loop=0)
+    config = GifConfig(size=s.gif_size, every_steps=s.gif_every_steps)
+    return make_plan_gif(Trajectory.load(plan_path), out, config, feedforward="identified",
+                         identified_path=identified, progress=True)
 
 
 PLOT_SECTIONS = {  # top folder (prefix) or "compare": report heading, in report order
@@ -304,7 +292,7 @@ def _truth_markdown(f: dict) -> list[str]:
              f"{'the nominal robot' if truth.get('nominal') else truth.get('source', '')}. Link masses x ({masses}); "
              f"friction viscous/Coulomb x ({fric}); tray payload {spec.get('payload_mass_kg', 0):.2f} kg. "
              "The planner, the controllers and the identification never see it.",
-             f"- Identification against it: RMS torque error / Q_max identified "
+             "- Identification against it: RMS torque error / Q_max identified "
              + " ".join(f"{100 * e:.2f}" for e in f["ident_rel_rms"] or []) + " %, nominal model "
              + " ".join(f"{100 * e:.2f}" for e in f["ident_rel_rms_nominal"] or []) + " %.",
              f"- Base parameters: the {len(bp.get('significant', []))} that carry >= 1 % of a joint's Q_max are within "

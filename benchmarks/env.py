@@ -33,7 +33,8 @@ def forward_and_back(n: int) -> np.ndarray:
     return a
 
 
-def interleaved(env: WaiterEnv, torques: list, bare: Plant, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def interleaved(env: WaiterEnv, torques: list, bare: Plant,
+                actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Wall times per env step, and of replaying its plant torques (``torques``, filled by
     ``record_plant_torques``) on ``bare`` through ``Plant.step``, then as raw PyBullet steps, right
     after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio."""

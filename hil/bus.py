@@ -122,8 +122,8 @@ class SyncNetwork(canopen.Network):
         raise RuntimeError("a SyncNetwork is dispatched by its Link; it has no notifier to connect")
 
     def send_message(self, can_id: int, data, remote: bool = False) -> None:
-        self.link.transmit(self.side, can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=can_id > 0x7FF,
-                                                  is_remote_frame=remote))
+        self.link.transmit(self.side, can.Message(arbitration_id=can_id, data=bytes(data),
+                                                  is_extended_id=can_id > 0x7FF, is_remote_frame=remote))
 
     def send_periodic(self, can_id: int, data, period: float, remote: bool = False) -> "PeriodicTask":
         task = PeriodicTask(self.link, self.side, can_id, data, period, remote)

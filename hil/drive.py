@@ -289,7 +289,8 @@ class DriveEmulator:
     # --- state machine ----------------------------------------------------------------------
     def _controlword(self, cw: int) -> None:
         before = self.sm.state
-        if before == cia402.FAULT and (cw & cia402.FAULT_RESET_BIT) and not (self.sm.last_controlword & cia402.FAULT_RESET_BIT):
+        rising_reset = (cw & cia402.FAULT_RESET_BIT) and not (self.sm.last_controlword & cia402.FAULT_RESET_BIT)
+        if before == cia402.FAULT and rising_reset:
             self._clear_fault()
         after = self.sm.command(cw)
         if after != before:
@@ -530,7 +531,8 @@ class DriveEmulator:
         self._fe_time_s += self.dt_s
         if self._fe_time_s > self.p.fe_timeout_s + 1e-12:
             self.sm.flags |= cia402.FOLLOWING_ERROR
-            self._event(f"following error {error_rad:+.4f} rad for {self._fe_time_s * 1e3:.1f} ms", EMCY_FOLLOWING_ERROR)
+            self._event(f"following error {error_rad:+.4f} rad for {self._fe_time_s * 1e3:.1f} ms",
+                        EMCY_FOLLOWING_ERROR)
             self._raise_fault(EMCY_FOLLOWING_ERROR, ERR_REG_GENERIC | ERR_REG_PROFILE)
 
     def _start_ramp(self, decel_rad_s2: float) -> None:
@@ -597,7 +599,8 @@ class DriveStation:
         self.network = SyncNetwork(link, "drives")
         self.network.bus = link.attach("drives", self.on_frame)
         ods = ods or {}
-        self.drives = [DriveEmulator(n, self.network, dt_s, float(q), clock, ods.get(n)) for n, q in zip(node_ids, q0_rad)]
+        self.drives = [DriveEmulator(n, self.network, dt_s, float(q), clock, ods.get(n))
+                       for n, q in zip(node_ids, q0_rad)]
         self.by_id = {d.id: d for d in self.drives}
         self._routes: dict = {}
 

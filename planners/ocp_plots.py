@@ -1,24 +1,24 @@
-"""The paper's Figs. 4-10 for a planned trajectory, as PNG files (matplotlib, Agg backend).
+"""The paper's Figs. 4-10 for a planned trajectory, as PNG files.
 
 plan_velocities.png (Fig. 4), plan_torques.png (Fig. 5), plan_cups.png (Figs. 6-9),
 plan_path_wrist.png (Fig. 10), plus plan_tilt.png (the tray's tilt from vertical).
+Figures are drawn on ``matplotlib.figure.Figure`` and saved through the Agg canvas: no pyplot,
+and matplotlib's global backend is left alone.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from waiter_env.atomic import atomic_path
+from waiter_env.model import RobotModel
+from waiter_env.scenario import Scenario
+from waiter_env.trajectory import Trajectory
 
-from waiter_env.atomic import atomic_path  # noqa: E402
-from waiter_env.model import RobotModel  # noqa: E402
-from waiter_env.scenario import Scenario  # noqa: E402
-from waiter_env.trajectory import Trajectory  # noqa: E402
-
-from .ocp_check import cup_motion  # noqa: E402
+from .ocp_check import cup_motion
 
 
 def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: str | Path) -> list[Path]:
@@ -29,7 +29,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     x = traj.states()
     paths = []
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig = _figure((8, 4.5))
+    ax = fig.subplots()
     for j in range(6):
         ax.plot(t, traj.qd[:, j] / lim.qd_max_rad_s[j], label=f"$\\dot q_{j + 1}$")
     ax.plot(t, x[:, 4] / max(np.abs(x[:, 4]).max(), 1e-12), "k--", label="$\\dot s$ / max")
@@ -37,7 +38,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     _finish(ax, "joint velocities / $\\dot q_{max}$ (Fig. 4)", "normalized")
     paths.append(_save(fig, out_dir / "plan_velocities.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig = _figure((8, 4.5))
+    ax = fig.subplots()
     for j in range(6):
         ax.plot(t, traj.tau_ff[:, j] / lim.tau_max_nm[j], label=f"$Q_{{M{j + 1}}}$")
     _limits(ax, margin)
@@ -46,7 +48,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
 
     forces = np.array([model.cup_specific_forces(*k) for k in zip(traj.q, traj.qd, traj.qdd)])
     n_cups = forces.shape[1]
-    fig, axes = plt.subplots(n_cups, 1, figsize=(8, 2.2 * n_cups), sharex=True)
+    fig = _figure((8, 2.2 * n_cups))
+    axes = fig.subplots(n_cups, 1, sharex=True)
     for i, ax in enumerate(np.atleast_1d(axes)):
         ax.plot(t, np.hypot(forces[:, i, 0], forces[:, i, 1]), label=f"$a_{{T,{i + 1}}}$")
         ax.plot(t, margin * scenario.cups.mu * forces[:, i, 2], "r--", label="0.9 $\\mu\\, a_z$")
@@ -58,7 +61,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     np.atleast_1d(axes)[-1].set_xlabel("t in s")
     paths.append(_save(fig, out_dir / "plan_cups.png"))
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    fig = _figure((8, 5))
+    axes = fig.subplots(2, 1, sharex=True)
     axes[0].plot(t, x[:, 0], "k", label="s")
     axes[0].set_ylabel("s")
     for j in range(3):
@@ -72,7 +76,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     paths.append(_save(fig, out_dir / "plan_path_wrist.png"))
 
     speed, accel, tilt = cup_motion(model, traj.q, traj.qd, traj.qdd)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig = _figure((8, 3.5))
+    ax = fig.subplots()
     ax.plot(t, np.degrees(tilt), "k", label="tilt of the tray normal")
     ax.set_ylabel("deg")
     ax2 = ax.twinx()
@@ -102,8 +107,14 @@ def _finish(ax, title: str, ylabel: str) -> None:
     ax.legend(loc="upper right", fontsize=8, ncol=4)
 
 
-def _save(fig, path: Path) -> Path:
+def _figure(size: tuple[float, float]) -> Figure:
+    """A figure on its own Agg canvas: pyplot and matplotlib's global backend stay untouched."""
+    fig = Figure(figsize=size)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    plt.close(fig)
     return path

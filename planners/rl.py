@@ -28,14 +28,21 @@ from waiter_env.atomic import atomic_path, write_json
 from waiter_env.env import EnvConfig, WaiterEnv
 from waiter_env.env_reward import RewardConfig
 from waiter_env.errors import WaiterError
+from waiter_env.protocols import require_extra
 from waiter_env.scenario import PAPER_SCENARIO, load_scenario
 
 ALGORITHMS = ("ppo", "sac")
+RL_MODULES = ("torch", "stable_baselines3")  # the [rl] extra: pip install "waiter[rl]"
 SHIPPED_POLICY = Path(__file__).resolve().parent / "assets" / "ppo_waiter.zip"
 
 
 class TrainingError(WaiterError, ValueError):
     """A training option is out of range, or a policy file cannot be used."""
+
+
+def require_rl(what: str = "reinforcement learning") -> None:
+    """Raise a one-line ``MissingExtraError`` naming the [rl] extra if torch or SB3 is missing."""
+    require_extra("rl", RL_MODULES, what)
 
 
 @dataclass(frozen=True)
@@ -233,6 +240,7 @@ def _callback(config: TrainConfig, out: Path | None, curve: list):
 
 def train(config: TrainConfig, out: str | Path | None = None) -> TrainResult:
     """Train ``config.algo`` on WaiterEnv (jerk mode); with ``out``: policy, checkpoints, curve, json."""
+    require_rl("training")
     config.check()
     load_scenario(config.scenario)  # a bad scenario fails here with one line, not in a worker
     out = None if out is None else Path(out)
@@ -260,19 +268,22 @@ def write_outputs(result: TrainResult, config: TrainConfig, out: Path) -> None:
     plot_curve(result.episode_steps, result.episode_returns, png, f"{config.algo.upper()} on WaiterEnv (jerk)")
     meta = {"config": asdict(config), "total_steps": int(result.model.num_timesteps), "wall_s": result.wall_s,
             "steps_per_s": result.steps_per_s, "episodes": len(result.episode_returns),
-            "final_mean_return_20": float(np.mean(result.episode_returns[-20:])) if len(result.episode_returns) else None,
+            "final_mean_return_20": (float(np.mean(result.episode_returns[-20:]))
+                                     if len(result.episode_returns) else None),
             "curve": {"steps": result.episode_steps.tolist(), "returns": result.episode_returns.tolist()}}
     write_json(out / "train.json", meta)
     result.files = {"policy": result.policy_path, "curve": png, "meta": out / "train.json"}
 
 
 def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -> None:
-    """Episode return against environment steps, with a 20-episode running mean (PNG, Agg)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Episode return against environment steps, with a 20-episode running mean (PNG; drawn on its
+    own Agg canvas, matplotlib's global backend is left alone)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     if len(returns):
         ax.plot(steps, returns, ".", ms=3, alpha=0.4, label="episode return")
         k = min(20, len(returns))
@@ -286,7 +297,6 @@ def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
 
 
 # --- the trained policy as a waiter_env Policy ---------------------------------------------
@@ -315,6 +325,7 @@ class RLPolicy:
 
 def load_model(path: str | Path | None = None):
     """Load a PPO or SAC zip (default: the shipped policy) on the CPU."""
+    require_rl("the RL policy")
     from stable_baselines3 import PPO, SAC
 
     path = Path(path) if path is not None else SHIPPED_POLICY

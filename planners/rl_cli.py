@@ -45,7 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args) -> int:
-    from .rl import TrainConfig, train
+    from .rl import TrainConfig, require_rl, train
+
+    require_rl("training")
 
     config = TrainConfig(algo=args.algo, total_steps=args.steps, n_envs=args.envs, seed=args.seed,
                          scenario=str(args.scenario), checkpoint_every=args.checkpoint_every,
@@ -65,6 +67,16 @@ def cmd_bench(args) -> int:
 
     config = BenchConfig.from_cli(args.episodes, args.seed, args.policy, args.scenario, args.families,
                                   args.methods)
+    if "rl" in config.methods:
+        from waiter_env.errors import MissingExtraError
+
+        from .rl import require_rl
+
+        try:
+            require_rl("the method rl")
+        except MissingExtraError as exc:
+            others = ",".join(m for m in config.methods if m != "rl") or "planner"
+            raise MissingExtraError(f"{exc}, or leave rl out: --methods {others}") from None
     report = run_bench(config, args.out)
     print(report.markdown)
     print(f"wrote {', '.join(str(p) for p in report.files.values())}")

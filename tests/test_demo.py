@@ -8,10 +8,26 @@ import waiter_demo
 from waiter_cli import main
 
 
-def test_quick_demo_end_to_end(tmp_path):
-    assert main(["demo", "--quick", "--logs", str(tmp_path)]) in (0, 1)
+def _strings(doc):
+    if isinstance(doc, dict):
+        doc = list(doc.values())
+    if isinstance(doc, list):
+        for value in doc:
+            yield from _strings(value)
+    elif isinstance(doc, str):
+        yield doc
+
+
+def test_quick_demo_end_to_end(tmp_path, capsys):
+    assert main(["demo", "--quick", "--out", str(tmp_path)]) in (0, 1)
     (run,) = list(tmp_path.iterdir())
     assert not run.name.endswith(".partial")
+    assert ".partial" not in capsys.readouterr().out  # the stages' "wrote ..." lines name final paths
+    for doc in run.rglob("*.json"):  # provenance: relative to the run folder, or absolute; never .partial
+        paths = [v for v in _strings(json.loads(doc.read_text()))
+                 if "/" in v and " " not in v and v.endswith((".npz", ".json", ".urdf", ".log", ".toml"))]
+        missing = [p for p in paths if not (run / p).exists()]
+        assert not missing, f"{doc.relative_to(run)} names paths that do not exist: {missing}"
     for stage_file in ("identification/identified.json", "plan/plan.npz", "plan/plan.json",
                        "run/run.json", "run/compare.json", "hil/hil.json", "hil/hil.log"):
         assert (run / stage_file).is_file(), stage_file
@@ -26,7 +42,7 @@ def test_quick_demo_end_to_end(tmp_path):
     assert frames.ndim == 4 and len(frames) > 10 and frames.std() > 0
 
 
-def test_interrupted_demo_leaves_nothing(tmp_path, monkeypatch):
+def test_interrupted_demo_leaves_nothing(tmp_path):
     calls = []
 
     def interrupted(argv):
@@ -35,9 +51,8 @@ def test_interrupted_demo_leaves_nothing(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return 0
 
-    monkeypatch.setattr(waiter_demo, "_call", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        waiter_demo.run_demo(tmp_path / "logs", quick=True)
+        waiter_demo.run_demo(tmp_path / "logs", quick=True, cli=interrupted)
     assert calls == ["identify", "plan"]
     assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []
 

@@ -51,7 +51,8 @@ def test_logs_read_back_with_python_can(tmp_path, suffix):
     got = []
     link.attach("drives", got.append)
     net = link.network("master")
-    frames = [(0x080, b""), (0x301, bytes(range(8))), (0x401, b"\x10\x27"), (0x601, b"\x40\x00\x10\x00\x00\x00\x00\x00")]
+    frames = [(0x080, b""), (0x301, bytes(range(8))), (0x401, b"\x10\x27"),
+              (0x601, b"\x40\x00\x10\x00\x00\x00\x00\x00")]
     for cid, data in frames:
         net.send_message(cid, data)
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == frames  # dispatched synchronously

@@ -2,7 +2,7 @@
 import warnings
 
 from waiter_env.plant import PlantConfig
-from waiter_env.trajectory import Trajectory, rest_to_rest_along_path
+from waiter_env.trajectory import rest_to_rest_along_path
 
 from hil.busload import BusLoadWarning
 from hil.runner import HilConfig, HilRig

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as pb
-from pybullet_utils.bullet_client import BulletClient
 
-from waiter_env.plant import FLOOR_Z_M
+from waiter_env.plant import FLOOR_Z_M, connect
 from waiter_env.scenario import Scenario
 
 BASE = -1  # PyBullet's index of the root link, the pedestal
@@ -23,7 +22,7 @@ class Clearance:
 
     def __init__(self, scenario: Scenario, cap_m: float = 0.5):
         self.cap_m = float(cap_m)
-        self.client = BulletClient(connection_mode=pb.DIRECT)
+        self.client = connect(pb.DIRECT)
         self._cid = self.client._client
         floor = self.client.createCollisionShape(pb.GEOM_PLANE)
         self.floor_id = self.client.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])

@@ -4,7 +4,6 @@ on the plant) and the collision clearance (9), nonlinear; and the fine-grid chec
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -12,11 +11,9 @@ from waiter_env.model import RobotModel
 from waiter_env.scenario import Scenario
 
 from .clearance import Clearance
+from .excitation_config import ExcitationConfig
 from .fourier import FourierTrajectory, fourier_basis, period_grid, rest_constraint_matrix
 from .sensitivity import RegressorJacobians
-
-if TYPE_CHECKING:
-    from .excitation import ExcitationConfig
 
 N = 6
 
