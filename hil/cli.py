@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from waiter_env.cli import add_scenario_option, add_truth_option, with_truth_seed
+from waiter_env.checks import failures
+from waiter_env.console import json_line
+from waiter_env.cli import add_plan_world_options, add_scenario_option, add_truth_option, plan_worlds, with_truth_seed
 from waiter_env.scenario import load_scenario
 
 
@@ -24,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "hil_trace.npz, hil.json and the CAN log to --out.",
                         epilog="example: waiter hil replay plan.npz --out logs/hil --fault drop:0x301:0.5-0.52")
     p.add_argument("plan", type=Path, help="trajectory file (.npz)")
-    _common(p)
+    _common(p, plan_world=True)
     p.add_argument("--can-log", default=None, help="CAN log path; the suffix picks the format "
                                                    "(.log candump, .asc, .blf; default: OUT/hil.log)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
@@ -67,9 +70,12 @@ def _bus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate, bit/s")
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    add_scenario_option(p)
-    add_truth_option(p)
+def _common(p: argparse.ArgumentParser, plan_world: bool = False) -> None:
+    if plan_world:
+        add_plan_world_options(p)
+    else:
+        add_scenario_option(p)
+        add_truth_option(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--interface", default="virtual", help="python-can interface (default: virtual)")
     p.add_argument("--channel", default=None, help="its channel (default: a unique virtual channel)")
@@ -106,11 +112,16 @@ def cmd_replay(args) -> int:
 
     from .replay import replay_plan
 
-    scenario = with_truth_seed(load_scenario(args.scenario), args)
-    plan = _with_feedforward(Trajectory.load(args.plan), scenario, args)
-    result = replay_plan(scenario, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan))
+    plan = Trajectory.load(args.plan)
+    scenario, plant = plan_worlds(plan, args)
+    plan = _with_feedforward(plan, scenario, args)
+    extra = {"scenario_sha256": scenario.sha256(), "plant_scenario_sha256": plant.sha256()}
+    result = replay_plan(plant, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan),
+                         extra=extra)
     _print_summary(result.summary)
-    return 0 if result.summary.get("error") is None else 1
+    for line in failures(result.summary["checks"]):
+        print(f"waiter hil replay: check failed: {line}", file=sys.stderr)
+    return 0 if result.summary["ok"] else 1
 
 
 def _with_feedforward(plan, scenario, args):
@@ -151,10 +162,10 @@ def cmd_busload(args) -> int:
         warnings.simplefilter("always")
         check_bus_load(load)
     for w in caught:
-        print(f"waiter hil busload: warning: {w.message}")
+        print(f"waiter hil busload: warning: {w.message}", file=sys.stderr)
     return 0
 
 
 def _print_summary(summary: dict) -> None:
     keys = ("t_s", "rtf", "max_cup_slip_m", "max_tracking_error_rad", "drive_faults", "error", "jitter")
-    print(json.dumps({k: summary[k] for k in keys if k in summary}))
+    print(json_line({k: summary[k] for k in keys if k in summary}))

@@ -12,6 +12,7 @@ time. In lock-step a log of ``replay_plan`` reproduces its trace exactly.
 """
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from waiter_env.atomic import write_json, write_npz
+from waiter_env.checks import outcome_checks
 from waiter_env.errors import WaiterError
 
 from .busload import BusLoadWarning
@@ -119,8 +121,10 @@ def write_outputs(rig: HilRig, out_dir: Path, log_path: Path, summary: dict) -> 
 
 
 def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_log: str | None = None,
-                plan_path: str | None = None, gains=None, progress: bool = True) -> ReplayResult:
-    """Stream ``plan`` over the bus; write the trace, hil.json and the CAN log to ``out_dir``."""
+                plan_path: str | None = None, gains=None, progress: bool = True,
+                extra: dict | None = None) -> ReplayResult:
+    """Stream ``plan`` over the bus on the world ``scenario``; write the trace, hil.json (with
+    ``extra`` and the outcome's ``checks``) and the CAN log to ``out_dir``."""
     out_dir = Path(out_dir)
     log_path = _log_path(can_log, out_dir)
     model = scenario.robot_model(friction=False)
@@ -129,7 +133,7 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
         warnings.simplefilter("always", BusLoadWarning)
         rig = HilRig(scenario, config, plan.q[0], gains=gains)
     for w in caught:
-        print(f"waiter hil: warning: {w.message}")
+        print(f"waiter hil: warning: {w.message}", file=sys.stderr)
     cycles = int(np.ceil((len(plan.t) - 1) / rig.steps_per_cycle)) + int(
         np.ceil(config.settle_s / config.bus.cycle_s))
     t0 = time.perf_counter()
@@ -141,8 +145,12 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
             except WaiterError as exc:
                 error = str(exc)
         extra = {"plan": plan_path, "t_e_s": plan.t_e, "error": error,
-                 "bus_load_warning": [str(w.message) for w in caught]}
+                 "bus_load_warning": [str(w.message) for w in caught], **(extra or {})}
         summary = summarize(rig, rig.trace.arrays(), time.perf_counter() - t0, extra)
+        summary["checks"] = outcome_checks(summary["max_cup_slip_m"], summary["cup_fell"], rig.trace.arrays()["q"],
+                                           model.q_min_rad, model.q_max_rad, summary.get("saturated_steps", 0),
+                                           drive_faults=len(summary["drive_faults"]), error=error)
+        summary["ok"] = all(c["ok"] for c in summary["checks"].values())
         trace = write_outputs(rig, out_dir, log_path, summary)
     finally:
         rig.close()

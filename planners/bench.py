@@ -22,7 +22,7 @@ nominal robot and cup mass; only the plant runs the true robot (the paper family
 scenario's own [truth]). The env's feed-forward (eq. 11) is likewise the nominal model plus
 nominal cups (written as an identified-model file, see ``controller_model``).
 
-Per episode: success (s = 1 at rest, every cup within 2 mm, WaiterEnv's criterion), t_e (the
+Per episode: success (s = 1 at rest, every cup within 1 mm, WaiterEnv's criterion and `waiter run`'s), t_e (the
 time of success), the largest cup slip, the largest constraint ratio (joint velocity, torque and
 non-slip eq. (18) against the full limits, and the chain's acceleration and jerk against theirs),
 and the energy, the integral of sum_j tau_j^2 over the episode (N^2 m^2 s).
@@ -436,8 +436,8 @@ def markdown(rows, family_rows, config: BenchConfig, meta: dict) -> str:
              "", "All scenarios:", "", _table(rows)]
     for f in config.families:
         parts += ["", f"Family `{f}`:", "", _table([r for r in family_rows if r["family"] == f])]
-    parts += ["", f"t_e: time to rest at s = 1 (successful episodes only). Naive motion: {meta['naive_duration_s']:.2f} s "
-                  f"smooth cruise. Wall time {meta['wall_s']:.0f} s."]
+    parts += ["", "t_e: time to rest at s = 1 (successful episodes only). "
+                  f"Naive motion: {meta['naive_duration_s']:.2f} s smooth cruise. Wall time {meta['wall_s']:.0f} s."]
     return "\n".join(parts)
 
 
@@ -460,16 +460,18 @@ def write_report(out: Path, episodes, rows, family_rows, md: str, meta: dict, va
 
 
 def plot_bench(family_rows: list, path: Path) -> None:
-    """Bars per method and family: success rate, mean t_e, worst slip, mean energy (PNG, Agg)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Bars per method and family: success rate, mean t_e, worst slip, mean energy (PNG; drawn on
+    its own Agg canvas, matplotlib's global backend is left alone)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     methods = list(dict.fromkeys(r["method"] for r in family_rows))
     families = list(dict.fromkeys(r["family"] for r in family_rows))
     panels = (("success_rate", "success rate"), ("t_e_mean_s", "mean t_e (s)"),
               ("max_slip_mm", "max cup slip (mm)"), ("energy_mean_nm2s", "mean ∫τ² dt (N²m²s)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
+    fig = Figure(figsize=(14, 3.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(panels))
     width = 0.8 / len(families)
     x = np.arange(len(methods))
     for ax, (key, label) in zip(axes, panels):
@@ -483,4 +485,3 @@ def plot_bench(family_rows: list, path: Path) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)

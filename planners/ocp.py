@@ -32,6 +32,8 @@ from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, dense_grid, joint_trajectory, sample_chain
 
 from .ocp_check import check_trajectory, node_times
+from .ocp_feasibility import holding_violation
+from .ocp_interrupt import interruptible
 from .ocp_nlp import U_DIM, X_DIM, NodeModel, Transcription
 from .symbolic import SymbolicPath, SymbolicRobot, joint_motion, level_joint_motion
 from .toppra_baseline import BaselineError, LevelTrayPath, LevelTrayPlan, plan_level_tray
@@ -41,6 +43,12 @@ G_CONE_SCALE = 9.81  # m/s^2, scales the friction-cone rows to O(1)
 
 class PlanningError(WaiterError):
     """The OCP could not be solved: infeasible limits, an unreachable path or an IPOPT failure."""
+
+
+class PlanningTimeout(PlanningError):
+    """Planning ran out of its wall-time budget (``OcpOptions.max_wall_s``): a failed check, exit 1."""
+
+    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,12 @@ class OcpOptions:
     dense_tolerance: float = 1e-3  # allowed dense-grid overshoot of a ratio above 1
     progress: bool = True
     cup_payload: bool = True  # the cups load the tray in the torque constraint and tau_ff
+    tip: bool = True  # keep every cup from tipping too: |f_t| <= (r / h_com) f_z beside eq. (18)
     t_e_bounds_s: tuple[float, float] = (0.05, 60.0)
+    max_wall_s: float | None = 120.0  # plan() stops (PlanningTimeout) after this long; None: no limit
+    # IPOPT's inertia correction beyond this is a gradient step that makes no progress, and MUMPS then
+    # delays pivots until its fill-in (and one factorization) grows a hundredfold: 30-78 s an iteration
+    max_hessian_perturbation: float = 1e8
 
 
 @dataclass
@@ -75,7 +88,8 @@ class SolveReport:
 
 
 class _Progress(ca.Callback):
-    """IPOPT iteration callback that advances a tqdm bar."""
+    """IPOPT iteration callback that advances a tqdm bar. The bar has no total: IPOPT's
+    iteration count is not known beforehand (``max_iter`` is only a cap), so it counts."""
 
     def __init__(self, n_w: int, n_g: int, n_p: int):
         ca.Callback.__init__(self)
@@ -142,6 +156,7 @@ class WaiterOcp:
         self.nlp = Transcription(self._node_model(), self.n, self.k_jerk, x_free, u_free, self.n_cups,
                                  compile_nodes=self.options.compile)
         self._solvers = {}
+        self.deadline = None  # time.perf_counter() by which every solve must end (plan() sets it)
         self.tighten = self._no_tightening()
         self.last = None
         self.build_s = time.perf_counter() - t0
@@ -172,13 +187,18 @@ class WaiterOcp:
         return NodeModel(ca.Function("node", [x, mu], [g], {"cse": True}),
                          ca.Function("tray_normal_xy", [x], [R_IE[0:2, 2]], {"cse": True}))
 
-    def _solver(self, warm: bool):
+    def _solver(self, warm: bool, wall_s: float | None = None):
         key = "warm" if warm else "cold"
+        if self._solvers.get(key, (None, None, wall_s))[2] != wall_s:
+            del self._solvers[key]  # IPOPT takes its wall-time limit when the solver is built (~10 ms)
         if key not in self._solvers:
             progress = _Progress(self.nlp.n_w, self.nlp.n_g, self.n_cups)
             ipopt = {"print_level": 0, "max_iter": self.options.max_iter, "tol": self.options.tol,
                      "mu_init": self.options.mu_init, "barrier_tol_factor": self.options.barrier_tol_factor,
+                     "max_hessian_perturbation": self.options.max_hessian_perturbation,
                      "mumps_pivot_order": 0, "sb": "yes"}  # AMD ordering: the fastest here
+            if wall_s is not None:
+                ipopt["max_wall_time"] = wall_s
             if warm:
                 ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-5,
                               "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
@@ -186,8 +206,18 @@ class WaiterOcp:
             opts = {"ipopt": ipopt, "print_time": False, "iteration_callback": progress, "calc_lam_p": False,
                     "show_eval_warnings": False,
                     **self.nlp.derivatives}
-            self._solvers[key] = (ca.nlpsol(f"waiter_{key}", "ipopt", self.nlp.nlp, opts), progress)
-        return self._solvers[key]
+            self._solvers[key] = (ca.nlpsol(f"waiter_{key}", "ipopt", self.nlp.nlp, opts), progress, wall_s)
+        return self._solvers[key][:2]
+
+    def _wall_budget_s(self) -> float | None:
+        """Seconds the next solve may take: to ``deadline``, else ``max_wall_s``; raises when none is left."""
+        if self.deadline is None:
+            return self.options.max_wall_s
+        left = self.deadline - time.perf_counter()
+        if left <= 0:
+            raise PlanningTimeout(f"planning stopped: its wall-time limit max_wall_s = {self.options.max_wall_s:g} s "
+                                  f"is used up before the {self._mode} OCP's next solve")
+        return left
 
     # --- bounds -----------------------------------------------------------------------------
     def _no_tightening(self) -> dict:
@@ -225,8 +255,14 @@ class WaiterOcp:
         ubg = np.concatenate([np.zeros(self.nlp.n_defects), np.tile(row_hi, n + 1), np.zeros(2)])
         if not self.options.tilt:
             lbg[-2:], ubg[-2:] = -inf, inf  # level by construction
-        p = m * mu * t["non_slip"]
+        p = m * self.contact_coefficients(mu) * t["non_slip"]
         return lbw, ubw, lbg, ubg, p
+
+    def contact_coefficients(self, mu: float) -> np.ndarray:
+        """(n_cups,) each cup's cone coefficient: min(mu, r / h_com), so that one cone of eq. (18)
+        keeps the cup from sliding and from tipping (``CupSpec.tip_ratio``); mu alone with
+        ``OcpOptions.tip=False``."""
+        return self.scenario.cups.contact_coefficients(mu, tip=self.options.tip)
 
     # --- initial guess ----------------------------------------------------------------------
     def initial_guess(self, baseline: LevelTrayPlan | None, stretch: float = 1.1) -> np.ndarray:
@@ -270,14 +306,14 @@ class WaiterOcp:
         if self.options.tilt:
             x[1:4] = self.wrist_start
         xs = x[self.nlp.x_free] / self.nlp.x_scale
-        g = np.array(self.nlp.g_node(xs, np.full(self.n_cups, self.margin * mu))).ravel()
+        g = np.array(self.nlp.g_node(xs, self.margin * self.contact_coefficients(mu))).ravel()
         for family, rows in self.node_rows.items():
             values = g[rows]
             bad = np.flatnonzero(values > 0 if family == "non_slip" else np.abs(values) > 1.0)
             if bad.size:
                 i = int(bad[0])
                 joint = i + 4 if family == "wrist_acceleration" else i + 1
-                what = f"cup {i + 1} slides" if family == "non_slip" else \
+                what = f"cup {i + 1} slides or tips" if family == "non_slip" else \
                     f"the {family.replace('_', ' ')} of joint {joint} is {abs(values[i]):.3f} x its 90 % limit"
                 raise PlanningError(f"infeasible limits: at the start pose (at rest, tray level) {what}")
 
@@ -291,18 +327,19 @@ class WaiterOcp:
         """Run IPOPT (cold unless lam = (lam_x, lam_g) is given); keeps the solution in ``last``."""
         mu = self.scenario.cups.mu if mu is None else mu
         warm = lam is not None
-        solver, progress = self._solver(warm)
+        solver, progress = self._solver(warm, self._wall_budget_s())
         lbw, ubw, lbg, ubg, p = self.bounds(mu)
         args = {"x0": np.clip(w0, lbw, ubw), "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg, "p": p}
         if warm:
             args["lam_x0"], args["lam_g0"] = lam
         t0 = time.perf_counter()
         progress.iterations = 0
-        with tqdm(total=self.options.max_iter, desc=desc, unit="it", disable=not self.options.progress,
+        with tqdm(total=None, desc=desc, unit="it", disable=not self.options.progress,
                   leave=False, mininterval=0.25) as bar:
             progress.bar = bar
             try:
-                sol = solver(**args)
+                with interruptible():
+                    sol = solver(**args)
             except RuntimeError as exc:  # an evaluation error inside CasADi: one line, not its traceback
                 lines = [ln for ln in str(exc).splitlines() if ln.strip()]
                 raise PlanningError(f"IPOPT stopped with an error: {lines[-1] if lines else exc}") from None
@@ -311,11 +348,19 @@ class WaiterOcp:
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = stats.get("return_status", "unknown")
+        if status == "Maximum_WallTime_Exceeded":
+            raise PlanningTimeout(f"planning stopped at its wall-time limit max_wall_s = {self.options.max_wall_s:g} s: "
+                                  f"{stats.get('iter_count', progress.iterations)} IPOPT iterations on the {self._mode} "
+                                  f"OCP had not converged (nearly infeasible limits slow IPOPT down)")
         w = np.array(sol["x"]).ravel()
         self.last = {"w": w, "lam_x": np.array(sol["lam_x"]).ravel(), "lam_g": np.array(sol["lam_g"]).ravel(),
                      "mu": mu, "status": status, "success": bool(stats.get("success", False))}
         return SolveReport(status, self.last["success"], int(stats.get("iter_count", progress.iterations)), wall,
                            float(w[0]))
+
+    @property
+    def _mode(self) -> str:
+        return "tilting" if self.options.tilt else "level-tray"
 
     def resolve(self, mu: float | None = None, desc: str = "IPOPT warm") -> SolveReport:
         """Warm re-solve from the last solution (primal and dual), e.g. for another mu."""
@@ -369,7 +414,8 @@ def solve_with_refinement(ocp: WaiterOcp, w0: np.ndarray, mu: float | None = Non
 def check_dense(ocp: WaiterOcp) -> dict:
     """The dense-grid check of the last solution (see ``ocp_check.check_trajectory``)."""
     t, q, qd, qdd, x, nodes = ocp.dense_motion()
-    return check_trajectory(ocp.scenario, ocp.model, t, q, qd, qdd, x, nodes[2], mu=ocp.last["mu"])
+    return check_trajectory(ocp.scenario, ocp.model, t, q, qd, qdd, x, nodes[2],
+                            mu=ocp.contact_coefficients(ocp.last["mu"]), figures=ocp.options.tilt)
 
 
 def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
@@ -387,33 +433,66 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     a_max, and the t_e of the TOPP-RA level-tray baseline and of this OCP with the tray held level).
 
     Raises:
-        PlanningError: unreachable path, infeasible limits or an IPOPT failure (names the status).
+        PlanningError: unreachable path, infeasible limits (the arm cannot be held somewhere along the
+            path, ``ocp_feasibility``) or an IPOPT failure (names the status).
+        PlanningTimeout: planning took longer than ``options.max_wall_s``.
     """
     options = options or OcpOptions()
     model = model or scenario.robot_model()
     if options.cup_payload:
         model = with_cup_payload(model, scenario.cups)  # eq. (29) with the arm's load
     t_start = time.perf_counter()
+    deadline = None if options.max_wall_s is None else t_start + options.max_wall_s
     try:
         baseline, baseline_error = plan_level_tray(scenario, model), None
     except BaselineError as exc:
         baseline, baseline_error = None, str(exc)
     try:
+        if baseline is None and (violation := holding_violation(scenario, model)) is not None:
+            raise PlanningError(violation.message())
         ocp = WaiterOcp(scenario, model, options)
+        ocp.deadline = deadline
         ocp.check_start()
         reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
-        level = level_tray_ocp(scenario, model, options, baseline) if options.level_check else None
+        level = level_check(scenario, model, options, baseline, deadline)
         meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start)
         meta["level_tray"]["toppra_error"] = baseline_error
         meta["cup_payload"] = options.cup_payload
-        return ocp.trajectory(meta)
+        meta["cup_binding"] = scenario.cups.binding() if options.tip else ["slip"] * scenario.cups.count
+        meta["cup_cone_coefficient"] = ocp.contact_coefficients(scenario.cups.mu).tolist()
+        return ocp.trajectory(meta).bind(scenario)
     except UnreachableError as exc:
         raise PlanningError(f"unreachable path: {exc}") from None
 
 
-def level_tray_ocp(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None) -> dict:
+def level_check(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
+                deadline: float | None) -> dict | None:
+    """The level-tray OCP beside TOPP-RA, or why it did not run. It only checks the baseline, so it
+    neither runs without one (TOPP-RA found the level tray infeasible: IPOPT would wander) nor
+    fails the plan when IPOPT fails on it; running out of time still ends the plan."""
+    if not options.level_check:
+        return None
+    if baseline is None:
+        return _level_not_run("not run: TOPP-RA found no level-tray motion")
+    try:
+        return level_tray_ocp(scenario, model, options, baseline, deadline)
+    except PlanningTimeout:
+        raise
+    except PlanningError as exc:
+        return _level_not_run(f"failed: {exc}")
+
+
+def _level_not_run(status: str) -> dict:
+    return {"t_e": None, "status": status, "iterations": 0, "constraint_ratio": None}
+
+
+def level_tray_ocp(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
+                   deadline: float | None = None) -> dict:
     """The same OCP with the tray held level (the check against TOPP-RA): t_e and status."""
-    ocp = WaiterOcp(scenario, model, replace(options, tilt=False))
+    # CasADi's VM, not compiled C: gcc takes ~1 s, and the s-only problem converges in ~15 iterations,
+    # which cost 0.3 s more on the VM (break-even near 30 iterations)
+    ocp = WaiterOcp(scenario, model, replace(options, tilt=False, compile=False))
+    ocp.deadline = deadline
     reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
     return {"t_e": reports[-1].t_e, "status": reports[-1].status,
             "iterations": sum(r.iterations for r in reports), "wall_s": sum(r.wall_s for r in reports),
@@ -428,7 +507,7 @@ def baseline_check(scenario: Scenario, model: RobotModel, baseline: LevelTrayPla
     q, qd, qdd = baseline.joint_trajectory(t)
     x = np.zeros((len(t), X_DIM))
     x[:, 0], x[:, 4], x[:, 8] = s, sd, sdd
-    return check_trajectory(scenario, model, t, q, qd, qdd, x, None)
+    return check_trajectory(scenario, model, t, q, qd, qdd, x, None, figures=False)
 
 
 def plan_meta(scenario, ocp: WaiterOcp, reports, check, baseline: LevelTrayPlan | None, level: dict | None,

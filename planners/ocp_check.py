@@ -36,15 +36,19 @@ def cup_motion(model: RobotModel, q, qd, qdd):
     return np.array(speed), np.array(accel), np.array(tilt)
 
 
-def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u, mu: float | None = None) -> dict:
+def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u, mu: float | None = None,
+                     figures: bool = True) -> dict:
     """Constraint ratios and figures of merit of a motion sampled on the dense grid t (m,).
 
     Args:
         q, qd, qdd: (m, 6) joint motion; x: (m, 12) chain states (s_ddot is x[:, 8]);
-        u: (n, 4) jerks or None (TOPP-RA has none); mu: friction coefficient (scenario's if None).
+        u: (n, 4) jerks or None (TOPP-RA has none); mu: each cup's cone coefficient, scalar or
+            (n_cups,) (default: the scenario's min(mu, r / h_com), slip and tip in one cone).
+        figures: also the tray's tilt and the cups' speeds and accelerations (a third of the time);
+            without them only the ratios, ``max_ratio``, ``active_fraction`` and ``series``.
     """
     lim, margin = scenario.limits, scenario.limits.margin
-    mu = scenario.cups.mu if mu is None else mu
+    mu = scenario.cups.contact_coefficients() if mu is None else np.asarray(mu, float)
     tau = model.inverse_dynamics(q, qd, qdd)
     forces = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
     r_qd = np.abs(qd) / (margin * np.asarray(lim.qd_max_rad_s))
@@ -66,13 +70,16 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
     families = ("joint_velocity", "torque", "non_slip", "acceleration", "jerk")
     worst = max(ratio[k] for k in families if k in ratio)
     active = np.max(np.column_stack([r_qd, r_tau, r_cup]), axis=1) >= 1.0 - ACTIVE_WITHIN
-    speed, accel, tilt = cup_motion(model, q, qd, qdd)
-    return {"constraint_ratio": ratio, "node_family_ratios": family, "max_ratio": float(worst),
-            "active_fraction": float(_time_fraction(t, active)),
-            "tilt_max_deg": float(np.degrees(tilt.max())),
-            "tilt_end_deg": [float(np.degrees(tilt[0])), float(np.degrees(tilt[-1]))],
-            "cup_v_max_m_s": float(speed.max()), "cup_a_max_m_s2": float(accel.max()),
-            "series": {"t": t, "tau": tau, "forces": forces, "r_cup": r_cup, "tilt": tilt}}
+    out = {"constraint_ratio": ratio, "node_family_ratios": family, "max_ratio": float(worst),
+           "active_fraction": float(_time_fraction(t, active)),
+           "series": {"t": t, "tau": tau, "forces": forces, "r_cup": r_cup}}
+    if figures:
+        speed, accel, tilt = cup_motion(model, q, qd, qdd)
+        out.update({"tilt_max_deg": float(np.degrees(tilt.max())),
+                    "tilt_end_deg": [float(np.degrees(tilt[0])), float(np.degrees(tilt[-1]))],
+                    "cup_v_max_m_s": float(speed.max()), "cup_a_max_m_s2": float(accel.max())})
+        out["series"]["tilt"] = tilt
+    return out
 
 
 def _position_ratio(model: RobotModel, q) -> float:

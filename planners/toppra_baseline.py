@@ -164,7 +164,8 @@ def plan_level_tray(scenario: Scenario, model: RobotModel | None = None, n_grid:
             JointAccelerationConstraint(np.column_stack([-alim, alim])),
             _path_acceleration_limit(len(grid), margin * lim.s_dd_max_1_s2)]
     cups = second_order_coefficients(lambda *a: model.cup_specific_forces(*a).ravel(), q, q1, q2)
-    F, g = friction_cone_rows(scenario.cups.count, margin * scenario.cups.mu)
+    cone = float(scenario.cups.contact_coefficients().min())  # min(mu, r / h_com): slip and tip
+    F, g = friction_cone_rows(scenario.cups.count, margin * cone)
     base.append(PathCoefficients(*cups, F, g))
 
     a_t, b_t, c_t = second_order_coefficients(model.rigid_body_torque, q, q1, q2)

@@ -100,7 +100,7 @@ def run_json_keys() -> set:
 
 def test_cli_replay_writes_trace_summary_and_asc_log(scenario, model, tmp_path):
     from waiter_cli import main
-    plan = gentle_plan(scenario, model, t_e=0.2, ds=0.005, n=8)
+    plan = gentle_plan(scenario, model, t_e=0.5, ds=0.005, n=8).bind(scenario)  # cups stick: 0.6 m/s^2
     plan.save(tmp_path / "plan.npz")
     rc = main(["hil", "replay", str(tmp_path / "plan.npz"), "--out", str(tmp_path / "out"),
                "--can-log", str(tmp_path / "out" / "bus.asc"), "--fault", "drop:0x301:0.1-0.1",

@@ -74,10 +74,11 @@ def test_tall_cups_tip_only_when_they_may_rotate(scenario, model, rotation):
                             cups__positions_m=scenario.cups.positions_m * [1, 1, 0] + [0, 0, 0.1])
     q = tilted_pose(model, default_start(tall), [0.0, 1.0, 0.0], np.radians(15.0))
     with Plant(tall, PlantConfig(cup_rotation=rotation), q0=q) as plant:
-        while plant.t_s < 1.0:
+        while plant.t_s < 1.5:
             plant.step(hold_torque(model, plant, q))
         R_tray, _ = plant.tray_pose()
-        axes = [_matrix_from_quat(plant.client.getLinkState(plant.robot_id, link)[5])[:, 2] for link in plant.cups.links]
+        axes = [_matrix_from_quat(plant.client.getLinkState(plant.robot_id, link)[5])[:, 2]
+                for link in plant.cups.links]
     tilt_deg = np.degrees(np.arccos(np.clip([a @ R_tray[:, 2] for a in axes], -1.0, 1.0)))
     if rotation:
         assert np.all(tilt_deg > 45.0), tilt_deg

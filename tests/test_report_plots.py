@@ -67,10 +67,14 @@ def test_compare_plot_overlays_the_runs(tmp_path):
 
 def test_run_command_writes_the_compare_plot(tmp_path, monkeypatch):
     kinds = {"identified": 1e-5, "nominal": 2e-5, "none": 1e-3}
-    fake_run = lambda plan, scenario, kind, args, out: write_run(out, synthetic_trace(kinds[kind], kind != "none"))
+    def fake_run(plan, scenario, plant, kind, args, out):
+        return {**write_run(out, synthetic_trace(kinds[kind], kind != "none")), "checks": {}, "ok": True}
+
     monkeypatch.setattr(run_cli, "run_one", fake_run)
     monkeypatch.setattr(run_cli.Trajectory, "load", staticmethod(lambda path: None))
-    monkeypatch.setattr(run_cli, "plan_scenario", lambda plan, override: None)
+    scenario = Namespace(robot_model=lambda: None, limits=Namespace(qd_max_rad_s=None))
+    monkeypatch.setattr(run_cli, "plan_worlds", lambda plan, args: (scenario, scenario))
+    monkeypatch.setattr(run_cli, "check_plan", lambda *a: None)
     args = Namespace(plan=tmp_path / "plan.npz", scenario=None, feedforward=None, model="identified.json",
                      compare=True, out=str(tmp_path / "run"), backend="sim")
     assert run_cli.run_command(args) == 0

@@ -8,11 +8,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import write_json
+from .atomic import check_output_folder, write_json
+from .console import json_line
 from .control import DEFAULT_BANDWIDTH_RAD_S, FEEDFORWARD_KINDS
 from .protocols import import_optional
-from .errors import ScenarioError
+from .errors import ScenarioError, WaiterError
 from .scenario import PAPER_SCENARIO, Scenario, load_scenario
+
+
+HOLD_MAX_S = 3600.0
 
 
 def register_modules(sub: argparse._SubParsersAction, names) -> None:
@@ -51,7 +55,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("plan", type=Path, help="trajectory file (.npz with its .json sidecar)")
     p.add_argument("--out", type=Path, default=Path("logs/run"), help="output folder (default: logs/run)")
-    p.add_argument("--scenario", default=None, help="scenario TOML (default: the plan's own, else the paper's)")
     p.add_argument("--feedforward", choices=FEEDFORWARD_KINDS, default=None,
                    help="model of the feed-forward (default: identified with --model, else nominal)")
     p.add_argument("--model", type=Path, default=None, help="identified.json for --feedforward identified")
@@ -64,7 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare", action="store_true",
                    help="also run the other feed-forwards (identified if --model, nominal, none) into subfolders")
     p.add_argument("--seed", type=int, default=0, help="seed of the backend's measurement noise")
-    add_truth_option(p)
+    p.add_argument("--cup-rotation", action="store_true",
+                   help="let the cups tip and spin (as [plant] cup_rotation = true; a step costs several times more)")
+    add_plan_world_options(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -88,6 +93,43 @@ def with_truth_seed(scenario: Scenario, args) -> Scenario:
     return scenario.with_random_truth(seed)
 
 
+def add_plan_world_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default=None,
+                   help="scenario TOML; must be the plan's own (default: the one the plan carries)")
+    p.add_argument("--plant-scenario", default=None, metavar="FILE",
+                   help="run the plan on another world on purpose (a lower mu, other masses): the plant "
+                        "simulates FILE, the controller keeps the plan's scenario")
+    add_truth_option(p)
+
+
+def plan_worlds(plan, args) -> tuple[Scenario, Scenario]:
+    """(the plan's scenario, the plant's world) for ``waiter run`` and ``waiter hil replay``.
+
+    The plan carries its scenario; ``--scenario`` naming a different one is refused with the
+    first differing field. ``--plant-scenario`` and ``--truth-seed`` change only the plant.
+    """
+    given = load_scenario(args.scenario) if args.scenario is not None else None
+    try:
+        scenario = plan.scenario()
+    except WaiterError:
+        if given is None:
+            raise
+        scenario = given
+    if given is not None and (diff := scenario.first_difference(given)) is not None:
+        section, key = diff.split(".")
+        raise ScenarioError(f"--scenario {args.scenario} is not the plan's scenario: {diff} differs "
+                            f"(plan {_short(scenario.to_dict()[section][key])}, given "
+                            f"{_short(given.to_dict()[section][key])}); to run the plan on another world, "
+                            f"pass --plant-scenario")
+    plant = load_scenario(args.plant_scenario) if args.plant_scenario is not None else scenario
+    return scenario, with_truth_seed(plant, args)
+
+
+def _short(value) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def cmd_scenario(args) -> int:
     scenario = with_truth_seed(load_scenario(args.file), args)
     path = scenario.wrist_path()
@@ -100,6 +142,10 @@ def cmd_scenario(args) -> int:
 def cmd_hold(args) -> int:
     from .plant import Plant, PlantConfig
 
+    if not 0 < args.seconds <= HOLD_MAX_S:
+        raise ScenarioError(f"--seconds must be in (0, {HOLD_MAX_S:g}] s, got {args.seconds}")
+    if args.out is not None:
+        check_output_folder(args.out)
     scenario = with_truth_seed(load_scenario(args.scenario), args)
     model = scenario.robot_model()
     with Plant(scenario, PlantConfig(gui=args.gui)) as plant:
@@ -110,7 +156,7 @@ def cmd_hold(args) -> int:
             plant.step(model.gravity_torque(q) + 4000.0 * (q_ref - q) - 40.0 * qd)
         slip = plant.cup_slip_m()
     result = {"seconds": args.seconds, "max_cup_slip_m": slip.tolist()}
-    print(json.dumps(result))
+    print(json_line(result))
     if args.out is not None:
         scenario.write_plant_urdf(args.out)
         write_json(Path(args.out) / "hold.json", {**result, "truth": scenario.truth_report()})

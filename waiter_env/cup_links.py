@@ -10,7 +10,8 @@ solver applies Coulomb friction (eq. 17): it slides in any direction, lifts off 
   spin; with the scenario's squat cups (radius / half-height = 1.5 > mu) a free cup slides long
   before it could tip.
 - ``rotation=True``: a spherical joint adds the three rotations, and the cup stands on a ring of
-  three spheres, so it can also tip and spin. Its contacts then cost about 2.5 times the step.
+  ``FOOT_RING`` spheres that resists tipping as its round base would, so it can also tip and spin.
+  Its contacts then cost several times the step.
 
 Why not a loose body in world coordinates: with a 400 us step, a sticking cup then creeps. The
 solver holds the contact's relative velocity at zero, but a free body moves on a straight line
@@ -26,10 +27,12 @@ import numpy as np
 from .scenario import CupSpec
 
 SLIDE_AXES = ("x", "y", "z")
-CUP_RGBA = "0.9 0.9 0.92 1"
+# each cup its own colour (cup i takes CUP_RGBA[i % 4]), all far from the blue tray and the yellow arm
+CUP_RGBA = ("0.90 0.12 0.12 1", "0.10 0.75 0.25 1", "0.97 0.97 0.97 1", "0.85 0.20 0.80 1")
 # the joints' intermediate links: light enough to leave the cup's dynamics alone (7 orders of
 # magnitude below its mass), heavy enough for the articulated-body recursion
 MASSLESS_KG = 1e-6
+FOOT_RING = 8  # feet of a cup that may rotate (their ring holds the rim r in every direction, 1.08 r at most)
 
 
 def cup_link_name(index: int) -> str:
@@ -73,25 +76,31 @@ def _cup_chain(index: int, pos_E, cups: CupSpec, foot_radius_m: float, rotation:
 
 
 def _feet(cups: CupSpec, foot_radius_m: float, rotation: bool) -> list[list[float]]:
-    """Foot sphere centres in the cup frame: one under the centre of mass, or a ring of three on
-    the rim. Three point contacts carry the same Coulomb cone as a flat base (the slip condition
-    of eq. 17 does not depend on the contact area) at three quarters of a cylinder's four."""
-    r, z = cups.radius_m - foot_radius_m, -cups.height_m / 2 + foot_radius_m
+    """Foot sphere centres in the cup frame (origin at the centre of mass): one under the centre
+    of mass, or a ring of FOOT_RING feet. Point contacts carry the same Coulomb cone as a flat base
+    (the slip condition of eq. 17 does not depend on the contact area). Against tipping, a ring
+    of N feet at radius rho supports the contact force out to rho cos(pi / N) in its worst
+    direction; rho = r / cos(pi / N) makes that the round base's r in every direction, so that
+    the cup tips where the planner's r / h_com says (three feet inside the rim held only half of it)."""
+    z = -cups.com_height + foot_radius_m
     if not rotation:
         return [[0.0, 0.0, z]]
-    return [[r * np.cos(a), r * np.sin(a), z] for a in 2.0 * np.pi * np.arange(3) / 3.0]
+    rho = cups.radius_m / np.cos(np.pi / FOOT_RING)
+    return [[rho * np.cos(a), rho * np.sin(a), z] for a in 2.0 * np.pi * np.arange(FOOT_RING) / FOOT_RING]
 
 
 def _cup_link(index: int, cups: CupSpec, feet, foot_radius_m: float) -> str:
     """A uniform solid cylinder (its visual) standing on its foot spheres (its collision)."""
     r, h, m = cups.radius_m, cups.height_m, cups.mass_kg
+    rgba = CUP_RGBA[index % len(CUP_RGBA)]
     i_xx, _, i_zz = (float(i) for i in cups.inertia_diag_kg_m2)
     collisions = "".join(f'<collision><origin xyz="{_xyz(f)}"/><geometry><sphere radius="{foot_radius_m!r}"/>'
                          f'</geometry></collision>' for f in feet)
     return (f'<link name="{cup_link_name(index)}"><inertial><mass value="{m!r}"/>'
             f'<inertia ixx="{i_xx!r}" iyy="{i_xx!r}" izz="{i_zz!r}" ixy="0" ixz="0" iyz="0"/></inertial>'
-            f'<visual><geometry><cylinder radius="{r!r}" length="{h!r}"/></geometry>'
-            f'<material name="{cup_link_name(index)}"><color rgba="{CUP_RGBA}"/></material></visual>'
+            f'<visual><origin xyz="0 0 {h / 2 - cups.com_height!r}"/>'
+            f'<geometry><cylinder radius="{r!r}" length="{h!r}"/></geometry>'
+            f'<material name="{cup_link_name(index)}"><color rgba="{rgba}"/></material></visual>'
             f'{collisions}</link>')
 
 

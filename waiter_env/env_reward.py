@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import SLIP_LIMIT_M
+
 
 @dataclass(frozen=True)
 class RewardConfig:
@@ -40,7 +42,7 @@ class RewardConfig:
 class TerminationConfig:
     """Thresholds of success and failure (see the module docstring); SI units."""
 
-    success_slip_m: float = 2e-3
+    success_slip_m: float = SLIP_LIMIT_M  # the same 1 mm as `waiter run`'s check (checks.py)
     failure_slip_m: float = 10e-3
     s_tol: float = 1e-3
     rest_p_dot: float = 1e-2

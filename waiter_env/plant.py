@@ -1,6 +1,7 @@
 """The plant: PyBullet simulates the torque-driven arm, its tray and the loose cups.
 
-One ``BulletClient`` per plant, never the default client. The plant simulates the true robot,
+One ``BulletClient`` per plant, never the default client, made by ``connect`` (which keeps
+PyBullet's ``argv[0]=`` off stdout). The plant simulates the true robot,
 not the nominal model: the URDF with the scenario's [truth] applied (masses, centres of mass,
 inertias, a tray payload; ``waiter_env/truth.py``) and the true joint friction. Its only dynamics
 are those (inertias from the file, PyBullet's link and joint damping off), and the cups rest on
@@ -19,7 +20,7 @@ without the chatter an explicit sign() torque has at 400 us.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
 from . import cup_links
+from .console import c_stdout_silenced
 from .scenario import Scenario
 
 FLOOR_Z_M = -0.6  # the pedestal in the URDF is 0.6 m high
@@ -34,6 +36,14 @@ CUP_FOOT_RADIUS_M = 0.003
 # collision groups: robot links touch neither each other nor the tray, the cups touch everything
 FLOOR, ARM, TRAY, CUP = 1, 2, 4, 8
 COLLIDES_WITH = {ARM: FLOOR | CUP, TRAY: FLOOR | CUP, CUP: FLOOR | ARM | TRAY | CUP}
+
+
+def connect(connection_mode: int = pb.DIRECT) -> BulletClient:
+    """A new ``BulletClient``. PyBullet prints ``argv[0]=`` on C's stdout as it connects: that goes
+    to /dev/null, so a command's stdout holds its result alone. Its build-time banner is on stderr
+    and stays there."""
+    with c_stdout_silenced():
+        return BulletClient(connection_mode=connection_mode)
 
 
 @dataclass(frozen=True)
@@ -61,7 +71,7 @@ class PlantConfig:
         noise: measurement noise, or None for exact readouts.
         solver_iterations: PyBullet's constraint-solver iterations per step.
         cup_rotation: let the cups tip and spin too (``cup_links``; the step then costs about
-            2.5 times as much).
+            4.5 times as much); ``[plant] cup_rotation`` in the scenario does the same.
     """
 
     gui: bool = False
@@ -70,6 +80,48 @@ class PlantConfig:
     solver_iterations: int = 50
     cup_rotation: bool = False
 
+
+@dataclass(frozen=True)
+class Camera:
+    """A camera for ``Plant.render``: it looks at ``target_m`` from ``distance_m`` away, turned by
+    ``yaw_deg`` about the world's z and tilted by ``pitch_deg`` (negative: from above), as
+    PyBullet's ``computeViewMatrixFromYawPitchRoll`` (z up) takes them.
+
+    Attributes:
+        target_m: (3,) the point in the image centre, world frame, m.
+        distance_m: from the target to the eye, m.
+        yaw_deg, pitch_deg: the eye's direction, deg.
+        fov_deg: vertical field of view, deg.
+    """
+
+    target_m: tuple[float, float, float] = (0.8, 0.0, 0.25)
+    distance_m: float = 3.0
+    yaw_deg: float = 50.0
+    pitch_deg: float = -32.0
+    fov_deg: float = 50.0
+    near_m: float = 0.05
+    far_m: float = 20.0
+
+    def matrices(self, width: int, height: int) -> tuple[list[float], list[float]]:
+        """PyBullet's view and projection matrices (16 floats each, column-major) for the image size."""
+        view = pb.computeViewMatrixFromYawPitchRoll(list(self.target_m), self.distance_m, self.yaw_deg,
+                                                    self.pitch_deg, 0.0, 2)
+        proj = pb.computeProjectionMatrixFOV(self.fov_deg, width / height, self.near_m, self.far_m)
+        return list(view), list(proj)
+
+    def project(self, points_m, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """World points (n, 3) m onto the image of ``render``: pixel coordinates (n, 2) (x right,
+        y down, from the top-left corner) and (n,) their depth on the scale of the depth buffer
+        ``render(..., depth=True)`` returns (0 at the near plane, 1 at the far one; NaN behind
+        the camera), so that a point is hidden where the buffer holds a smaller depth."""
+        view, proj = (np.asarray(m, float).reshape(4, 4).T for m in self.matrices(width, height))
+        points = np.atleast_2d(np.asarray(points_m, float))
+        clip = np.hstack([points, np.ones((len(points), 1))]) @ (proj @ view).T
+        w = clip[:, 3]
+        front = w > self.near_m
+        ndc = clip[:, :3] / np.where(front, w, 1.0)[:, None]
+        px = np.column_stack([(ndc[:, 0] + 1.0) * 0.5 * width, (1.0 - ndc[:, 1]) * 0.5 * height])
+        return px, np.where(front, 0.5 * (ndc[:, 2] + 1.0), np.nan)
 
 @dataclass
 class CupBodies:
@@ -99,11 +151,12 @@ class Plant:
         self.config = config
         self.dt_s = scenario.plant.dt_s
         self.tau_max_nm = np.array(scenario.limits.tau_max_nm, float)
+        self.cup_rotation = config.cup_rotation or scenario.plant.cup_rotation
         # the true robot: only the plant reads the scenario's [truth] (waiter_env/truth.py)
         self.friction = scenario.truth.friction(scenario.friction.joint_friction)
         self._urdf_text = scenario.plant_urdf_text()
         self._rng = np.random.default_rng(0)
-        self.client = BulletClient(connection_mode=pb.GUI if config.gui else pb.DIRECT)
+        self.client = connect(pb.GUI if config.gui else pb.DIRECT)
         self._cid = self.client._client
         self.q0 = np.array(default_start(scenario) if q0 is None else q0, float)
         self.reset()
@@ -138,7 +191,7 @@ class Plant:
         text = self._urdf_text
         if self.config.with_cups:
             text = cup_links.with_cups(text, self.scenario.cups, CUP_FOOT_RADIUS_M,
-                                       rotation=self.config.cup_rotation)
+                                       rotation=self.cup_rotation)
             flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         with tempfile.TemporaryDirectory(prefix="waiter_plant_") as tmp:
             urdf = Path(tmp) / "plant.urdf"
@@ -173,7 +226,7 @@ class Plant:
         slides = self.cups.slide_joints.ravel().tolist()
         if slides:
             c.setJointMotorControlArray(self.robot_id, slides, pb.VELOCITY_CONTROL, forces=[0.0] * len(slides))
-        for link in self.cups.links if self.config.cup_rotation else []:
+        for link in self.cups.links if self.cup_rotation else []:
             c.setJointMotorControlMultiDof(self.robot_id, link, pb.POSITION_CONTROL, targetPosition=[0, 0, 0, 1],
                                            positionGain=0.0, velocityGain=0.0, force=[0.0, 0.0, 0.0])
 
@@ -306,21 +359,46 @@ class Plant:
         """(n_cups,) bool: the cup is no longer on the tray (off its footprint or below its top)."""
         return self.cup_readouts()[2]
 
+    def cup_tilt_rad(self) -> np.ndarray:
+        """(n_cups,) each cup's tilt against the tray normal, rad (0 unless the cups may rotate)."""
+        if not self.cup_rotation or self.cups.count == 0:
+            return np.zeros(self.cups.count)
+        quats = [pb.getJointStateMultiDof(self.robot_id, link, physicsClientId=self._cid)[0]
+                 for link in self.cups.links]
+        return np.array([np.arccos(np.clip(_matrix_from_quat(q)[2, 2], -1.0, 1.0)) for q in quats])
+
     def cup_readouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """From one read of the cups' joints: positions in E (n_cups, 3) m, slip since reset in the
         tray's plane (n_cups,) m and fallen flags (n_cups,) bool."""
         offset = self._cup_slides()[0]
         pos = self.cups.start_E + offset
         fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
+        if self.cup_rotation:
+            fell |= self.cup_tilt_rad() > np.pi / 4  # tipped over
         return pos, np.linalg.norm(offset[:, :2], axis=1), fell
 
-    def render(self, width: int = 480, height: int = 360) -> np.ndarray:
-        """An RGB image (height, width, 3) uint8 from TinyRenderer (works headless)."""
-        c = self.client
-        view = c.computeViewMatrixFromYawPitchRoll([0.8, 0.0, 0.25], 3.0, 50.0, -32.0, 0.0, 2)
-        proj = c.computeProjectionMatrixFOV(50.0, width / height, 0.05, 20.0)
-        img = c.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER)
-        return np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))[:, :, :3].copy()
+    def render(self, width: int = 480, height: int = 360, camera: Camera | None = None, *,
+               target=None, distance: float | None = None, depth: bool = False):
+        """An RGB image (height, width, 3) uint8 from TinyRenderer (works headless).
+
+        Args:
+            width, height: image size, px.
+            camera: where to look from (default ``Camera()``: the whole arm from 3 m).
+            target: (3,) m, look at this point instead (the tray's origin, say: a camera that
+                follows the tray); distance: m, from this far instead.
+            depth: also return the depth buffer (height, width) float, on the scale of
+                ``Camera.project``'s depth.
+        """
+        camera = camera or Camera()
+        if target is not None or distance is not None:
+            camera = replace(camera, target_m=tuple(camera.target_m if target is None else map(float, target)),
+                             distance_m=camera.distance_m if distance is None else float(distance))
+        view, proj = camera.matrices(width, height)
+        img = self.client.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER)
+        rgb = np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))[:, :, :3].copy()
+        if depth:
+            return rgb, np.reshape(np.asarray(img[3], dtype=float), (height, width))
+        return rgb
 
     def close(self) -> None:
         if self.client is not None:

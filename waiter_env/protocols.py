@@ -76,7 +76,7 @@ class BackendState:
         q, qd: (6,) joint positions rad, velocities rad/s (as measured).
         tau_nm: (6,) the last applied motor torques, N m.
         cup_positions_E: (n_cups, 3) cup centres in the tray frame E, m.
-        cup_slip_m: (n_cups,) each cup's displacement in E since reset, m.
+        cup_slip_m: (n_cups,) each cup's slip since reset in the tray's plane (E's x-y), m.
         cup_fell: (n_cups,) bool, the cup left the tray.
         saturated_steps: inner steps since reset in which any joint saturated.
     """
@@ -122,6 +122,23 @@ def import_optional(name: str):
         if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
             raise
         return None
+
+
+def require_extra(extra: str, modules: tuple[str, ...], what: str = "this") -> list:
+    """The ``modules`` of the optional dependency group ``extra``, imported. If one of them (or a
+    module it needs) is not installed: a ``MissingExtraError`` whose one line names the extra and
+    how to install it, ``pip install "waiter[EXTRA]"``."""
+    from .errors import MissingExtraError
+
+    found = []
+    for name in modules:
+        try:
+            found.append(importlib.import_module(name))
+        except ModuleNotFoundError as exc:
+            missing = exc.name or name
+            raise MissingExtraError(f"{what} needs the optional dependencies [{extra}] ({', '.join(modules)}); "
+                                    f"{missing} is not installed: pip install \"waiter[{extra}]\"") from None
+    return found
 
 
 def backend_class(name: str) -> type:

@@ -29,6 +29,7 @@ class RunTrace:
             Its vertical settling into the contact is ``cup_sink_m``, from ``cups_E``.
         saturated: (N,) bool, a joint's command was cut at tau_max during that step.
         t_e: the plan's duration, s; wall_s: wall time of the run, s.
+        cup_fell: (n_cups,) bool, the cup had left the tray at the end.
     """
 
     t: np.ndarray
@@ -43,6 +44,7 @@ class RunTrace:
     t_e: float
     wall_s: float = 0.0
     info: dict = field(default_factory=dict)
+    cup_fell: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def cup_sink_m(self) -> np.ndarray:
@@ -72,6 +74,7 @@ class RunTrace:
                 "final_cup_slip_m": self.cup_slip_m[-1].tolist(),
                 "max_cup_sink_m": np.abs(self.cup_sink_m).max(axis=0).tolist(),
                 "saturated_steps": int(np.count_nonzero(self.saturated)),
+                "cup_fell": self.cup_fell.tolist(),
                 "max_torque_ratio": tau_ratio.tolist(),
                 "torque_within_limit": bool(np.all(tau_ratio <= 1.0) and not self.saturated.any()),
                 "wall_s": self.wall_s}
@@ -106,5 +109,6 @@ def execute_plan(plan: Trajectory, backend: Backend, feedforward: FeedForward, s
         tau[i], saturated[i] = block.tau_nm[0], block.saturated[0].any()
     tau[-1] = tau[-2] if n > 1 else tau[-1]
     t = np.arange(n) * backend.dt_s
+    fell = np.asarray(backend.state().cup_fell, bool)
     return RunTrace(t, q, qd, q_ref, tau, tau_ff, cups, slip, saturated, plan.t_e,
-                    time.perf_counter() - wall, backend.info())
+                    time.perf_counter() - wall, backend.info(), fell)

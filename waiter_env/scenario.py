@@ -8,24 +8,31 @@ footprint leaves the tray, or a path that leaves the workspace.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from .atomic import atomic_path
-from .errors import ScenarioError, UnreachableError
+from .errors import ScenarioError, UnreachableError, UrdfError
 from .friction import JointFriction
 from .model import RobotModel
 from .path import WristPath
-from .robot_description import SCENARIOS_DIR, tray_footprint, urdf_path
+from .robot_description import SCENARIOS_DIR, check_structure, parse_urdf, tray_footprint, urdf_path
 from .truth import TruthSpec, check_physical, true_urdf, truth_report
 from .wrist_ik import IKConfig
 
 PAPER_SCENARIO = SCENARIOS_DIR / "paper.toml"
 N = 6
+N_INTERVALS_RANGE = (2, 5000)
+# plausible ranges, inclusive (a low bound of 0 is exclusive): outside them a value is a typo or a unit slip
+RANGES = {"cups.mu": (0.0, 10.0, ""), "cups.mass_kg": (1e-4, 100.0, "kg"), "cups.radius_m": (1e-3, 0.5, "m"),
+          "cups.height_m": (1e-3, 0.5, "m"), "plant.dt_s": (1e-5, 0.1, "s"),
+          "plant.gravity_m_s2": (0.0, 100.0, "m/s^2"), "ocp.n_intervals": (*N_INTERVALS_RANGE, "")}
 
 
 def _spec(shape, doc: str = ""):
@@ -56,12 +63,35 @@ class CupSpec:
     positions_m: np.ndarray = field(metadata=_spec((None, 3), "Table 2, in E"))
     mu: float = field(default=0.34, metadata=_spec(()))
     mass_kg: float = field(default=0.15, metadata=_spec(()))
-    radius_m: float = field(default=0.03, metadata=_spec(()))
+    radius_m: float = field(default=0.03, metadata=_spec((), "the base's radius"))
     height_m: float = field(default=0.04, metadata=_spec(()))
+    com_height_m: float | None = field(default=None, metadata=_spec((), "above the base; default height / 2"))
 
     @property
     def count(self) -> int:
         return len(self.positions_m)
+
+    @property
+    def com_height(self) -> float:
+        """Height of a cup's centre of mass above its base, m."""
+        return self.height_m / 2 if self.com_height_m is None else self.com_height_m
+
+    @property
+    def tip_ratio(self) -> float:
+        """r / h_com: a sticking cup stays upright while |f_t| <= (r / h_com) f_z in E, the same
+        cone as eq. (18) with r / h_com for mu (the contact force's line of action stays inside
+        the round base)."""
+        return self.radius_m / self.com_height
+
+    def contact_coefficients(self, mu: float | None = None, tip: bool = True) -> np.ndarray:
+        """(n_cups,) the cone coefficient that binds each cup: min(mu, r / h_com), or mu alone."""
+        mu = self.mu if mu is None else mu
+        return np.full(self.count, min(mu, self.tip_ratio) if tip else mu)
+
+    def binding(self, mu: float | None = None) -> list[str]:
+        """Per cup, which constraint binds first: "slip" (mu) or "tip" (r / h_com)."""
+        mu = self.mu if mu is None else mu
+        return ["tip" if self.tip_ratio < mu else "slip"] * self.count
 
     @property
     def inertia_diag_kg_m2(self) -> np.ndarray:
@@ -111,6 +141,7 @@ class OcpSpec:
 class PlantSpec:
     dt_s: float = field(default=4e-4, metadata=_spec(()))
     gravity_m_s2: float = field(default=9.81, metadata=_spec(()))
+    cup_rotation: bool = field(default=False, metadata=_spec("bool", "cups may tip and spin (plant.PlantConfig)"))
 
 
 @dataclass(frozen=True)
@@ -148,8 +179,34 @@ class Scenario:
             if f.name == "source":
                 continue
             part = getattr(self, f.name)
-            out[f.name] = {k.name: _plain(getattr(part, k.name)) for k in dataclasses.fields(part)}
+            out[f.name] = {k.name: _plain(getattr(part, k.name)) for k in dataclasses.fields(part)
+                           if getattr(part, k.name) is not None}
         return out
+
+    def to_toml(self) -> str:
+        """The validated scenario as TOML text, which ``Scenario.from_toml`` reads back equal."""
+        return tomli_w.dumps(self.to_dict())
+
+    def sha256(self) -> str:
+        """SHA-256 of ``to_toml()``: the scenario's identity in plan files and run records."""
+        return hashlib.sha256(self.to_toml().encode()).hexdigest()
+
+    @classmethod
+    def from_toml(cls, text: str, source: str = "<toml>") -> "Scenario":
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+        return cls.from_dict(raw, source)
+
+    def first_difference(self, other: "Scenario") -> str | None:
+        """The first field (``section.key``) whose value differs from ``other``'s, or None."""
+        mine, theirs = self.to_dict(), other.to_dict()
+        for section in mine:
+            for key in mine[section]:
+                if mine[section][key] != theirs.get(section, {}).get(key):
+                    return f"{section}.{key}"
+        return None
 
     def with_truth(self, truth: TruthSpec) -> "Scenario":
         """A copy whose plant simulates ``truth``."""
@@ -207,6 +264,9 @@ class Scenario:
         _positive(src, "cups.mu", self.cups.mu)
         for name in ("mass_kg", "radius_m", "height_m"):
             _positive(src, f"cups.{name}", getattr(self.cups, name))
+        if not 0.0 < self.cups.com_height < self.cups.height_m:
+            raise ScenarioError(f"{src}: cups.com_height_m = {self.cups.com_height} m puts the centre of mass "
+                                f"outside a cup {self.cups.height_m} m high")
         for name in ("tau_max_nm", "qd_max_rad_s"):
             for j, v in enumerate(getattr(self.limits, name)):
                 _positive(src, f"limits.{name}[{j}]", v)
@@ -218,20 +278,41 @@ class Scenario:
             for j, v in enumerate(getattr(self.friction, name)):
                 if v < 0:
                     raise ScenarioError(f"{src}: friction.{name}[{j}] must be >= 0, got {v}")
-        _positive(src, "plant.dt_s", self.plant.dt_s)
-        _positive(src, "plant.gravity_m_s2", self.plant.gravity_m_s2)
         _positive(src, "ocp.k_jerk", self.ocp.k_jerk, allow_zero=True)
-        if self.ocp.n_intervals < 2:
-            raise ScenarioError(f"{src}: ocp.n_intervals must be >= 2, got {self.ocp.n_intervals}")
+        self._check_ranges()
         try:
             self.robot.ik_config
         except ValueError as exc:
             raise ScenarioError(f"{src}: robot: {exc}") from None
-        if not self.urdf.is_file():
-            raise ScenarioError(f"{src}: robot.urdf: no such file {self.urdf}")
-        check_physical(self.urdf.read_text(), self.truth, src)
-        self._check_cups_on_tray()
+        try:
+            check_physical(self._urdf_text(), self.truth, src)
+            self._check_cups_on_tray()
+        except UrdfError as exc:
+            raise UrdfError(f"{src}: robot.urdf = {_show(self.robot.urdf)}: {exc}") from None
         self._check_path()
+
+    def _check_ranges(self) -> None:
+        for where, (low, high, unit) in RANGES.items():
+            section, name = where.split(".")
+            value = getattr(getattr(self, section), name)
+            if not ((low < value if low == 0 else low <= value) and value <= high):
+                shown = f"{value:g}" if isinstance(value, float) else str(value)
+                bounds = f"{'(' if low == 0 else '['}{low:g}, {high:g}]"
+                raise ScenarioError(f"{self.source}: {where} = {shown} {unit} is out of range: it must be in "
+                                    f"{bounds} {unit}".replace("  ", " ").rstrip())
+
+    def _urdf_text(self) -> str:
+        """The URDF's text once it is known to be a URDF with the parts the model reads."""
+        try:
+            exists = self.urdf.is_file()
+            text = self.urdf.read_bytes().decode("utf-8") if exists else None
+        except (OSError, ValueError) as exc:  # unreadable, a name the OS refuses, or not UTF-8
+            reason = "not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else getattr(exc, "strerror", None) or exc
+            raise UrdfError(f"cannot read it as a URDF: {reason}") from None
+        if text is None:
+            raise UrdfError(f"no such file {_show(str(self.urdf))}")
+        check_structure(parse_urdf(text))
+        return text
 
     def _check_cups_on_tray(self) -> None:
         tray = tray_footprint(self.urdf)
@@ -241,9 +322,12 @@ class Scenario:
                 raise ScenarioError(
                     f"{self.source}: cups.positions_m[{i}] = ({x}, {y}) m: a cup of radius {r} m "
                     f"leaves the tray x [{tray.x_min:.3f}, {tray.x_max:.3f}], y [{tray.y_min:.3f}, {tray.y_max:.3f}] m")
-            if z <= tray.z_top:
-                raise ScenarioError(f"{self.source}: cups.positions_m[{i}] z = {z} m is not above the tray top "
-                                    f"z = {tray.z_top:.3f} m")
+            base = z - self.cups.com_height
+            if abs(base - tray.z_top) > 1e-3:
+                raise ScenarioError(
+                    f"{self.source}: cups.positions_m[{i}] z = {z} m puts the cup's base at z = {base:.4f} m, "
+                    f"not on the tray top z = {tray.z_top:.3f} m (its centre of mass is {self.cups.com_height} m "
+                    f"above its base: cups.com_height_m, default height_m / 2)")
         pos = self.cups.positions_m[:, :2]
         for i in range(len(pos)):
             for k in range(i + 1, len(pos)):
@@ -254,10 +338,16 @@ class Scenario:
 
     def _check_path(self) -> None:
         cp = self.path.control_points_m
-        if not 1 <= self.path.degree < len(cp):
+        if self.path.degree < 1:
+            raise ScenarioError(f"{self.source}: path.degree must be >= 1 (1: straight segments), got {self.path.degree}")
+        if self.path.degree >= len(cp):
             raise ScenarioError(f"{self.source}: path.degree = {self.path.degree} needs more than "
                                 f"{self.path.degree} control points, got {len(cp)}")
-        model = self.robot_model(friction=False)
+        try:
+            model = self.robot_model(friction=False)
+        except (ValueError, RuntimeError, IndexError) as exc:  # Pinocchio refuses the URDF
+            raise UrdfError(f"{self.source}: robot.urdf = {_show(self.robot.urdf)}: the robot model cannot be built from "
+                            f"it: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
         path = self.wrist_path()
         for s in np.linspace(0.0, 1.0, 401):
             try:
@@ -273,11 +363,17 @@ _SECTION_TYPES = {"robot": RobotSpec, "path": PathSpec, "cups": CupSpec, "limits
 def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
     """Read and validate a scenario TOML file (default: the paper's)."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file not found: {path}")
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
+        if not path.is_file():
+            raise ScenarioError(f"scenario file not found: {path}")
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start}): a scenario is a TOML file") from None
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"{path}: cannot read the scenario: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     return Scenario.from_dict(raw, str(path))
 
@@ -302,24 +398,45 @@ def _parse_section(data, name: str, cls, source: str):
 def _convert(value, shape, where: str, source: str):
     if shape == "str":
         if not isinstance(value, str):
-            raise ScenarioError(f"{source}: {where} must be a string, got {value!r}")
+            raise ScenarioError(f"{source}: {where} must be a string, got {_show(value)}")
+        return value
+    if shape == "bool":
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{source}: {where} must be true or false, got {_show(value)}")
         return value
     if shape == "int":
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{source}: {where} must be an integer, got {value!r}")
+            raise ScenarioError(f"{source}: {where} must be an integer, got {_show(value)}")
         return value
+    expected = tuple(shape)
+    dims = tuple("n" if e is None else e for e in expected)
+    want = "a number" if not expected else "shape " + str(dims).replace("'", "")
+    if (leaf := _non_number(value)) is not None:
+        kind = {bool: "a boolean", str: "a string", dict: "a table"}.get(type(leaf), type(leaf).__name__)
+        raise ScenarioError(f"{source}: {where} must {'hold numbers only' if expected else 'be a number'}, "
+                            f"got {_show(leaf)} ({kind})")
     try:
         arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{source}: {where} must be numeric, got {value!r}") from None
-    expected = tuple(shape)
+    except (ValueError, OverflowError):  # ragged lists, or an integer beyond any float
+        raise ScenarioError(f"{source}: {where} must be {want} of finite numbers, got {_show(value)}") from None
     if arr.ndim != len(expected) or any(e is not None and e != a for e, a in zip(expected, arr.shape)):
-        dims = tuple("n" if e is None else e for e in expected)
-        want = "a number" if not expected else "shape " + str(dims).replace("'", "")
-        raise ScenarioError(f"{source}: {where} must be {want}, got shape {arr.shape}: {value!r}")
+        raise ScenarioError(f"{source}: {where} must be {want}, got shape {arr.shape}: {_show(value)}")
     if not np.all(np.isfinite(arr)):
         raise ScenarioError(f"{source}: {where} holds a non-finite number: {value!r}")
     return float(arr) if not expected else arr
+
+
+def _non_number(value):
+    """The first leaf of nested lists that is not an int or a float (booleans are not numbers), else None."""
+    if isinstance(value, list):
+        return next((bad for v in value if (bad := _non_number(v)) is not None), None)
+    return None if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+
+
+def _show(value, limit: int = 60) -> str:
+    """A value as the message shows it: TOML's true and false, anything else by repr, cut short."""
+    text = str(value).lower() if isinstance(value, bool) else repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _positive(source: str, where: str, value: float, allow_zero: bool = False) -> None:

@@ -1,12 +1,17 @@
 """The trajectory file shared by planners, control, env, hil and benchmarks (docs/design.md).
 
-``NAME.npz`` holds the shooting nodes, the jerk input and the dense 400 us joint trajectory;
-``NAME.json`` the scenario, the solver's report and the constraint ratios. Both are written
-atomically. The state is x = (p, p_dot, p_ddot) with p = (s, q4, q5, q6), driven by the jerk
-u through the integrator chain of eq. (22), integrated here exactly (it is linear).
+``NAME.npz`` is the plan, whole: the shooting nodes, the jerk input and the dense 400 us joint
+trajectory, the scenario it was planned for (``scenario_toml``, the validated scenario as TOML
+text, and ``scenario_sha256``) and the report (``meta_json``: solver, constraint ratios).
+``NAME.json`` is a summary derived from it for people and tools; losing it loses nothing. The
+npz is written atomically first, so an interrupted save leaves either the old pair or the new
+npz, never a new summary beside an old plan. The state is x = (p, p_dot, p_ddot) with
+p = (s, q4, q5, q6), driven by the jerk u through the integrator chain of eq. (22), integrated
+here exactly (it is linear).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,6 +102,8 @@ class Trajectory:
     qdd: np.ndarray
     tau_ff: np.ndarray
     meta: dict = field(default_factory=dict)
+    scenario_toml: str | None = None  # set by ``bind`` or read from the file
+    source: str = "trajectory"
 
     @property
     def t_e(self) -> float:
@@ -118,18 +125,45 @@ class Trajectory:
         """Chain states (m, 12) on the dense grid t."""
         return sample_chain(self.t_nodes, self.x_nodes, self.u, self.t)
 
+    def bind(self, scenario) -> "Trajectory":
+        """Attach the scenario the plan was made for (it travels in the file); returns self."""
+        self.scenario_toml = scenario.to_toml()
+        self.meta["scenario"] = scenario.to_dict()
+        self.meta["scenario_sha256"] = scenario.sha256()
+        return self
+
     def scenario(self):
-        """The scenario the plan was made for: its sidecar's, else the paper's."""
-        from .scenario import Scenario, load_scenario  # scenario imports the model, as we do
+        """The scenario the plan was made for, from the plan itself.
+
+        Raises:
+            PlanFileError: the plan carries no scenario, or its text does not match its SHA-256.
+        """
+        from .scenario import Scenario  # scenario imports the model, as we do
+        if self.scenario_toml is not None:
+            want = self.meta.get("scenario_sha256")
+            if want is not None and hashlib.sha256(self.scenario_toml.encode()).hexdigest() != want:
+                raise PlanFileError(f"{self.source}: its scenario does not match its SHA-256 {want[:12]}...: "
+                                    f"the file was altered")
+            return Scenario.from_toml(self.scenario_toml, f"{self.source} (its scenario)")
         raw = self.meta.get("scenario")
-        return Scenario.from_dict(raw, "plan sidecar") if isinstance(raw, dict) else load_scenario()
+        if isinstance(raw, dict):
+            return Scenario.from_dict(raw, f"{self.source} (its scenario)")
+        raise PlanFileError(f"{self.source}: the plan carries no scenario; pass --scenario FILE")
 
     def save(self, path: str | Path) -> None:
-        """Write ``path`` (.npz) and its ``.json`` sidecar, atomically; the json goes last."""
+        """Write ``path`` (.npz, the whole plan) and then its ``.json`` summary, each atomically."""
         path = Path(path).with_suffix(".npz")
         self.validate(str(path))
-        write_npz(path, **{k: getattr(self, k) for k in ARRAY_SHAPES})
-        write_json(path.with_suffix(".json"), self.meta)
+        if self.scenario_toml is None and isinstance(self.meta.get("scenario"), dict):
+            from .scenario import Scenario
+            self.bind(Scenario.from_dict(self.meta["scenario"], str(path)))
+        extra = {"meta_json": np.array(json.dumps(self.meta, default=_plain))}
+        if self.scenario_toml is not None:
+            extra.update(scenario_toml=np.array(self.scenario_toml),
+                         scenario_sha256=np.array(self.meta["scenario_sha256"]))
+        write_npz(path, **{k: getattr(self, k) for k in ARRAY_SHAPES}, **extra)
+        write_json(path.with_suffix(".json"), {**self.meta, "summary_of": path.name,
+                                               "note": "a summary: the plan and its scenario are in the npz"})
 
     @classmethod
     def load(cls, path: str | Path) -> "Trajectory":
@@ -138,16 +172,18 @@ class Trajectory:
         if not path.is_file():
             raise PlanFileError(f"trajectory file not found: {path}")
         try:
-            with np.load(path) as data:
+            with np.load(path, allow_pickle=False) as data:
                 arrays = {k: np.array(data[k], float) for k in ARRAY_SHAPES if k in data}
-        except (OSError, ValueError) as exc:
-            raise PlanFileError(f"{path}: not a readable .npz trajectory ({exc})") from None
+                text = {k: str(data[k]) for k in ("meta_json", "scenario_toml", "scenario_sha256") if k in data}
+        except (OSError, ValueError, EOFError, KeyError) as exc:
+            raise PlanFileError(f"{path}: not a readable .npz trajectory ({type(exc).__name__}: {exc})") from None
         missing = [k for k in ARRAY_SHAPES if k not in arrays]
         if missing:
             raise PlanFileError(f"{path}: missing arrays {', '.join(missing)}")
-        sidecar = path.with_suffix(".json")
-        meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
-        traj = cls(**arrays, meta=meta)
+        meta = _read_meta(path, text.get("meta_json"))
+        if "scenario_sha256" in text and meta.get("scenario_sha256") != text["scenario_sha256"]:
+            raise PlanFileError(f"{path}: its report and its scenario disagree (SHA-256)")
+        traj = cls(**arrays, meta=meta, scenario_toml=text.get("scenario_toml"), source=str(path))
         traj.validate(str(path))
         return traj
 
@@ -167,6 +203,31 @@ class Trajectory:
         for key in ("t_nodes", "t"):
             if np.any(np.diff(getattr(self, key)) <= 0):
                 raise PlanFileError(f"{where}: {key} is not strictly increasing")
+
+
+def _read_meta(path: Path, meta_json: str | None) -> dict:
+    """The plan's report: from the npz (``meta_json``), or for files written before it was
+    embedded, from the ``.json`` sidecar."""
+    try:
+        if meta_json is not None:
+            meta = json.loads(meta_json)
+        else:
+            sidecar = path.with_suffix(".json")
+            meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        raise PlanFileError(f"{path}: its report is not valid JSON ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict):
+        raise PlanFileError(f"{path}: its report must be a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _plain(obj):
+    """JSON for the numpy values a report may hold."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
 
 
 def rest_to_rest_along_path(model: RobotModel, path: WristPath, t_e_s: float, ds: float, n: int,
