@@ -28,6 +28,17 @@ MODE_CSP, MODE_CSV, MODE_CST = 8, 9, 10
 SUPPORTED_MODES = (MODE_CSP, MODE_CSV, MODE_CST)
 
 
+# the state bits of a statusword: (mask, value) per state, as CiA 402 tabulates them
+STATE_MASKS = {NOT_READY: (0x4F, 0x00), SWITCH_ON_DISABLED: (0x4F, 0x40), READY_TO_SWITCH_ON: (0x6F, 0x21),
+               SWITCHED_ON: (0x6F, 0x23), OPERATION_ENABLED: (0x6F, 0x27), QUICK_STOP_ACTIVE: (0x6F, 0x07),
+               FAULT_REACTION_ACTIVE: (0x4F, 0x0F), FAULT: (0x4F, 0x08)}
+
+
+def decode_statusword(sw: int) -> str | None:
+    """The state a statusword shows (its bits 0-3, 5 and 6), or None for a pattern of no state."""
+    return next((state for state, (mask, value) in STATE_MASKS.items() if int(sw) & mask == value), None)
+
+
 def decode_command(cw: int) -> str | None:
     """The device-control command of a controlword (bit 7 aside), or None for a reserved pattern."""
     if (cw & 0x02) == 0:

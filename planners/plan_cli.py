@@ -4,8 +4,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from waiter_env.atomic import check_output_folder
 from waiter_env.errors import WaiterError
-from waiter_env.scenario import PAPER_SCENARIO, load_scenario
+from waiter_env.scenario import N_INTERVALS_RANGE, PAPER_SCENARIO, load_scenario
 
 
 class PlanOptionError(WaiterError, ValueError):
@@ -30,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-level-check", action="store_true",
                    help="skip the level-tray OCP that checks the TOPP-RA baseline")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
+    p.add_argument("--max-wall-s", type=float, default=120.0, metavar="S",
+                   help="give up after S seconds of planning: one line and exit 1 (default 120)")
     p.set_defaults(func=cmd_plan)
 
 
@@ -39,6 +42,7 @@ def cmd_plan(args) -> int:
     from .ocp import OcpOptions, plan
     from .ocp_plots import plot_plan
 
+    check_output_folder(args.out)
     scenario = load_scenario(args.scenario)
     if args.mu is not None:
         if not args.mu > 0:
@@ -48,12 +52,15 @@ def cmd_plan(args) -> int:
         if not (args.k_jerk >= 0 and args.k_jerk < float("inf")):
             raise PlanOptionError(f"--k-jerk must be a finite number >= 0, got {args.k_jerk}")
         scenario = scenario.replace(ocp__k_jerk=args.k_jerk)
-    if args.intervals is not None and args.intervals < 2:
-        raise PlanOptionError(f"--intervals must be >= 2, got {args.intervals}")
+    low, high = N_INTERVALS_RANGE
+    if args.intervals is not None and not low <= args.intervals <= high:
+        raise PlanOptionError(f"--intervals must be in {low}..{high}, got {args.intervals}")
+    if not args.max_wall_s > 0:
+        raise PlanOptionError(f"--max-wall-s must be > 0, got {args.max_wall_s}")
     nominal = scenario.robot_model()
     model = identified_model(nominal, args.model) if args.model else nominal
     options = OcpOptions(n_intervals=args.intervals, level_check=not args.no_level_check,
-                         cup_payload=not args.no_cup_payload)
+                         cup_payload=not args.no_cup_payload, max_wall_s=args.max_wall_s)
     traj = plan(scenario, model, options)
     traj.meta["model"] = str(args.model) if args.model else "nominal"
     out = Path(args.out)

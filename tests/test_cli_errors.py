@@ -6,7 +6,6 @@ import time
 import tomllib
 
 import numpy as np
-import pytest
 
 from waiter_env.scenario import PAPER_SCENARIO
 
@@ -88,7 +87,7 @@ def test_debug_shows_the_traceback(tmp_path):
 
 def test_interrupted_run_leaves_no_half_written_output(tmp_path, scenario, model):
     """SIGINT in the middle of `waiter run`: exit 130, and no output file, whole or partial."""
-    plan = small_plan(scenario, model, t_e=20.0)
+    plan = small_plan(scenario, model, t_e=20.0).bind(scenario)
     plan.save(tmp_path / "plan.npz")
     out, log = tmp_path / "run", tmp_path / "stderr.txt"
     with open(log, "w") as err:

@@ -1,6 +1,5 @@
 """Pinocchio and PyBullet are one model; the regressor, friction and cup forces are consistent."""
 import numpy as np
-import pybullet as pb
 import pytest
 
 from waiter_env.plant import Plant, PlantConfig

@@ -29,7 +29,8 @@ of p against their limits), ``success``, ``failure`` (None or the reason), ``rew
 ``t_s``, ``saturated_steps``.
 
 Render modes: "rgb_array" (TinyRenderer, headless) and "human" (PyBullet's GUI, paced to real
-time; needs a display, so a headless instance lists only "rgb_array" in its metadata). Backends by name (``waiter_env.protocols``): "sim", "hil".
+time; needs a display, so a headless instance lists only "rgb_array" in its metadata). Backends by
+name (``waiter_env.protocols``): "sim", "hil".
 """
 from __future__ import annotations
 
@@ -116,7 +117,8 @@ class WaiterEnv(gym.Env):
             raise EnvError(f"unknown action_mode {action_mode!r} (known: {', '.join(ACTION_MODES)})")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise EnvError(f"unknown render_mode {render_mode!r} (known: rgb_array, human)")
-        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(*(() if scenario is None else (scenario,)))
+        self.scenario = (scenario if isinstance(scenario, Scenario)
+                         else load_scenario(*(() if scenario is None else (scenario,))))
         self.config = config or EnvConfig()
         self.action_mode, self.render_mode = action_mode, render_mode
         self.model = self.scenario.robot_model()

@@ -109,7 +109,7 @@ class RobotModel:
         if not np.all(np.isfinite(r)):
             raise UnreachableError(f"wrist centre {_fmt(r)} m is not a finite point")
         c3 = elbow_cosine(self.geometry, r)
-        if abs(c3) > 1.0 or np.hypot(r[0], r[1]) < 1e-9:
+        if not abs(c3) <= 1.0 or np.hypot(r[0], r[1]) < 1e-9:  # not: c3 is nan far out
             dist = np.linalg.norm(r - [0.0, 0.0, self.geometry.d1_m])
             raise UnreachableError(
                 f"wrist centre {_fmt(r)} m is out of reach: {dist:.3f} m from the shoulder, "

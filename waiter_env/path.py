@@ -20,9 +20,13 @@ class WristPath:
         inner = np.linspace(0.0, 1.0, n - self.degree + 1)
         knots = np.concatenate([np.zeros(self.degree), inner, np.ones(self.degree)])
         self.spline = BSpline(knots, self.control_points_m, self.degree, extrapolate=False)
-        self._d1 = self.spline.derivative(1)
-        self._d2 = self.spline.derivative(2)
-        self._d3 = self.spline.derivative(3)
+        self._d1, self._d2, self._d3 = (self._derivative(k) for k in (1, 2, 3))
+
+    def _derivative(self, order: int):
+        """d^order r_W / d s^order; beyond the degree it is zero (scipy refuses to take it)."""
+        if order <= self.degree:
+            return self.spline.derivative(order)
+        return lambda s: np.zeros(np.shape(s) + (3,))
 
     def position(self, s) -> np.ndarray:
         """r_W(s): (..., 3) m."""

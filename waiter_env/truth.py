@@ -27,6 +27,7 @@ Sizes of the paper's truth (``scenarios/paper.toml``) and of ``TruthSpec.random`
 """
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 
@@ -35,7 +36,7 @@ import pinocchio as pin
 
 from .errors import ScenarioError
 from .friction import JointFriction
-from .robot_description import JOINT_NAMES, TRAY_LINK
+from .robot_description import JOINT_NAMES, TRAY_LINK, parse_urdf
 
 N = 6
 # TruthSpec.random's ranges (see the module docstring for where they come from)
@@ -44,6 +45,9 @@ COM_SHIFT_M = (0.01, 0.03)
 INERTIA_FACTOR = (0.85, 1.15)
 FRICTION_FACTOR = (0.5, 2.0)
 PAYLOAD_KG = (0.3, 0.8)
+# what check_physical accepts at all: far beyond any real robot, short of numbers that overflow
+PLAUSIBLE = {"mass_factors": 10.0, "inertia_factors": 10.0, "viscous_factors": 100.0, "coulomb_factors": 100.0,
+             "payload_mass_kg": 100.0, "payload_inertia_kg_m2": 100.0, "payload_com_m": 1.0}
 TRAY_SIZE_M = (0.34, 0.28, 0.01)  # the payload's shape for its inertia: a plate under the tray
 
 
@@ -142,13 +146,20 @@ def moving_links(root: ET.Element) -> list[ET.Element]:
         joint = root.find(f"./joint[@name='{name}']")
         if joint is None:
             raise TruthError(f"the URDF has no joint {name!r}")
-        out.append(links[joint.find("child").get("link")])
+        child = joint.find("child")
+        link = links.get(child.get("link") if child is not None else None)
+        if link is None:
+            raise TruthError(f"the URDF's joint {name!r} names no existing child link")
+        out.append(link)
     return out
 
 
 def true_urdf(urdf_text: str, truth: TruthSpec) -> str:
     """The URDF text with the truth applied: the robot the plant simulates (without its cups)."""
-    root = ET.fromstring(urdf_text, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
+    try:
+        root = ET.fromstring(urdf_text, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
+    except ET.ParseError as exc:
+        raise TruthError(f"the URDF is not XML: {exc}") from None
     for j, link in enumerate(moving_links(root)):
         m, c, inertia = _read_inertial(link)
         D = np.diag(np.sqrt(truth.inertia_factors[j]))
@@ -168,19 +179,36 @@ def true_urdf(urdf_text: str, truth: TruthSpec) -> str:
 
 def _read_inertial(link: ET.Element) -> tuple[float, np.ndarray, np.ndarray]:
     """(mass, centre of mass (3,), inertia about it (3, 3)) in the link frame."""
+    name = link.get("name")
     inertial = link.find("inertial")
-    if inertial is None:
-        raise TruthError(f"URDF link {link.get('name')!r} has no <inertial>")
+    if inertial is None or inertial.find("mass") is None or inertial.find("inertia") is None:
+        raise TruthError(f"URDF link {name!r} has no <inertial> with <mass> and <inertia>")
     origin = inertial.find("origin")
-    xyz = np.fromstring(origin.get("xyz", "0 0 0"), sep=" ") if origin is not None else np.zeros(3)
-    rpy = np.fromstring(origin.get("rpy", "0 0 0"), sep=" ") if origin is not None else np.zeros(3)
+    xyz = _vector(origin.get("xyz", "0 0 0") if origin is not None else "0 0 0", name, "origin xyz")
+    rpy = _vector(origin.get("rpy", "0 0 0") if origin is not None else "0 0 0", name, "origin rpy")
     e = inertial.find("inertia")
-    get = lambda k: float(e.get(k, 0.0))
-    local = np.array([[get("ixx"), get("ixy"), get("ixz")],
-                      [get("ixy"), get("iyy"), get("iyz")],
-                      [get("ixz"), get("iyz"), get("izz")]])
+    try:
+        get = lambda k: float(e.get(k, 0.0))
+        local = np.array([[get("ixx"), get("ixy"), get("ixz")],
+                          [get("ixy"), get("iyy"), get("iyz")],
+                          [get("ixz"), get("iyz"), get("izz")]])
+        mass = float(inertial.find("mass").get("value"))
+    except (TypeError, ValueError):
+        raise TruthError(f"URDF link {name!r}: its <mass> or <inertia> holds something that is not a number") from None
+    if not (np.all(np.isfinite(local)) and math.isfinite(mass)):
+        raise TruthError(f"URDF link {name!r}: its <mass> or <inertia> holds a non-finite number")
     R = pin.rpy.rpyToMatrix(*rpy)
-    return float(inertial.find("mass").get("value")), xyz, R @ local @ R.T
+    return mass, xyz, R @ local @ R.T
+
+
+def _vector(text: str, link: str, what: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in text.split()])
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise TruthError(f"URDF link {link!r}: inertial {what} must be 3 finite numbers, got {text!r}")
+    return v
 
 
 def _write_inertial(link: ET.Element, mass: float, com: np.ndarray, inertia: np.ndarray) -> None:
@@ -202,7 +230,8 @@ def check_physical(urdf_text: str, truth: TruthSpec, source: str) -> None:
     """Raise TruthError (one line, naming the field) unless every true link is a physical body:
     mass > 0, inertia about the centre of mass positive definite and its principal moments obeying
     the triangle inequality (I1 + I2 >= I3)."""
-    root = ET.fromstring(urdf_text)
+    _check_plausible(truth, source)
+    root = parse_urdf(urdf_text)
     for j, link in enumerate(moving_links(root)):
         m, _, inertia = _read_inertial(link)
         mass = m * truth.mass_factors[j]
@@ -232,6 +261,15 @@ def check_physical(urdf_text: str, truth: TruthSpec, source: str) -> None:
                          f"(more than 0.5 m, off the link)")
 
 
+def _check_plausible(truth: TruthSpec, source: str) -> None:
+    """Every number of the truth within PLAUSIBLE's bounds (in absolute value)."""
+    for name, bound in PLAUSIBLE.items():
+        values = np.abs(np.atleast_1d(np.asarray(getattr(truth, name), float)))
+        if np.any(values > bound):
+            raise TruthError(f"{source}: truth.{name} = {np.asarray(getattr(truth, name)).tolist()} is implausible: "
+                             f"each value must be within {bound:g} in size")
+
+
 def is_physical(urdf_text: str, truth: TruthSpec) -> bool:
     try:
         check_physical(urdf_text, truth, "")
@@ -256,7 +294,7 @@ def _check_inertia(inertia: np.ndarray, field_desc: str, body: str, source: str)
 def truth_report(urdf_text: str, truth: TruthSpec, nominal_friction: JointFriction, source: str) -> dict:
     """The truth's parameters for a run's JSON: the spec, and the true links' masses, centres of mass
     and inertias, and the true friction, as the plant loaded them."""
-    root = ET.fromstring(true_urdf(urdf_text, truth))
+    root = parse_urdf(true_urdf(urdf_text, truth))
     links = {}
     for link in moving_links(root) + [root.find(f"./link[@name='{TRAY_LINK}']")]:
         m, c, inertia = _read_inertial(link)
