@@ -1,4 +1,4 @@
-# make test: create .venv if missing, install the project with its extras rl and test at the
+# make test: create .venv if missing, install the project with its extras rl, test and lint at the
 # versions of constraints.txt, run pytest.
 # make demo: the same set-up, then the main job (`waiter demo`).
 PYTHON ?= python3
@@ -6,19 +6,22 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo bench clean
+.PHONY: test lint demo bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first and pinned: 2.13.0's CPU build lies on this machine's disk
 	$(PY) -m pip install -q -c constraints.txt "torch==2.13.0"
-	# exact versions from constraints.txt; the extras: rl (torch, SB3) and test
-	$(PY) -m pip install -q -c constraints.txt -e ".[test,rl]"
+	# exact versions from constraints.txt; the extras: rl (torch, SB3), test and lint (ruff)
+	$(PY) -m pip install -q -c constraints.txt -e ".[test,rl,lint]"
 	touch $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
 
 demo: $(STAMP)
 	$(VENV)/bin/waiter demo

@@ -128,10 +128,17 @@ def make_gif(plan_path: Path, identified: Path, out: Path, s: DemoSettings) -> l
                          identified_path=identified, progress=True)
 
 
-PLOT_SECTIONS = {  # top folder (prefix) or "compare": report heading, in report order
+PLOT_SECTIONS = {  # top folder (itself, else its prefix) or "compare": report heading, in report order
     "identification": "Identification (Sect. 2.1)", "plan": "Plan (Sect. 3)",
+    "plan_light_k": f"Plan with a lighter jerk weight, k = {K_JERK_TIME_OPTIMAL:g} (`plan_light_k`)",
     "run": "Execution in the plant (Figs. 12-13)", "compare": "Feed-forward compared (Fig. 13)",
     "hil": "HIL replay through the CAN / CiA 402 harness",
+}
+SECTION_NOTES = {  # section: a paragraph under its heading
+    "plan_light_k": "The same path and model with a 100x lighter jerk term in eq. (23): joint 1's torque and "
+                    "velocity now both reach their limits, the picture of the paper's Figs. 4 and 5.",
+    "hil": "The plan streamed over the virtual CAN bus to six emulated CiA 402 drives (`waiter hil replay "
+           "--compare-run run`), in lock-step with the plant.",
 }
 PLOT_CAPTIONS = {  # file stem: caption, in report order within a folder; {kind} is the run's feed-forward
     "identification": "Fig. 2: measured, identified and nominal-model torques on the verification run, "
@@ -147,6 +154,10 @@ PLOT_CAPTIONS = {  # file stem: caption, in report order within a folder; {kind}
     "run_slip": "cup slip on the tray, {kind}",
     "compare_tracking_error": "Fig. 13 compared: |tracking error| per joint with identified feed-forward, "
                               "nominal feed-forward and PD alone (log scale)",
+    "hil_tracking": "tracking error per joint through the CAN bus and the CiA 402 drives, against the same "
+                    "plan executed directly in the plant (dashed)",
+    "hil_drive_states": "CiA 402 state of each drive over time, decoded from the statusword of every 2 ms bus "
+                        "cycle, with the drives' state changes and faults",
 }
 RUN_KINDS = {"identified": "identified feed-forward", "nominal": "nominal feed-forward", "none": "PD alone"}
 
@@ -163,6 +174,8 @@ def _plot_section(rel: Path) -> str:
     if rel.stem.startswith("compare"):
         return "compare"
     folder = rel.parts[0] if len(rel.parts) > 1 else ""
+    if folder in PLOT_SECTIONS:
+        return folder
     return next((s for s in PLOT_SECTIONS if folder.startswith(s)), "other")
 
 
@@ -179,6 +192,8 @@ def _plot_caption(rel: Path, main_kind: str | None) -> str:
     else:
         kind = rel.parent.as_posix()
     text = PLOT_CAPTIONS.get(rel.stem, rel.stem.replace("_", " "))
+    if rel.parts[0] == "plan_light_k":
+        text = f"lighter jerk weight k = {K_JERK_TIME_OPTIMAL:g}, {text}"
     return text.replace("{kind}", RUN_KINDS.get(kind, kind))
 
 
@@ -313,5 +328,6 @@ def _plots_markdown(plots: list[tuple[str, str, str]]) -> list[str]:
         if sec != section:
             section = sec
             lines += [f"### {PLOT_SECTIONS.get(sec, 'Other plots')}", ""]
+            lines += [SECTION_NOTES[sec], ""] if sec in SECTION_NOTES else []
         lines += [f"![{caption}]({path})", "", f"*{caption}* (`{path}`)", ""]
     return lines

@@ -13,6 +13,8 @@ Modules, one job each:
   state machine, cyclic setpoints and feedback.
 - ``runner``: lock-step (and wall-clock paced) cycles of bus, drives and plant.
 - ``replay``: a plan or a CAN log through the drives, with the trace, hil.json and the log.
+- ``plots``: a replay's figures: tracking error through CAN (against a direct run) and the
+  drives' CiA 402 states over time.
 - ``faults``: dropped, delayed, duplicated, corrupted frames; drive faults; master bus-off.
 - ``safety``: setpoint limits before anything is sent.
 - ``backend``: the WaiterEnv backend "hil".

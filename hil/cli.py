@@ -24,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = hsub.add_parser("replay", help="stream a plan over the bus to the drives",
                         description="Stream PLAN.npz over CAN to the six drive emulators and write "
-                                    "hil_trace.npz, hil.json and the CAN log to --out.",
+                                    "hil_trace.npz, hil.json, the CAN log and the figures hil_tracking.png "
+                                    "and hil_drive_states.png to --out.",
                         epilog="example: waiter hil replay plan.npz --out logs/hil --fault drop:0x301:0.5-0.52")
     p.add_argument("plan", type=Path, help="trajectory file (.npz)")
     _common(p, plan_world=True)
@@ -44,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-cup-payload", dest="cup_payload", action="store_false",
                    help="leave the cups out of a recomputed feed-forward (default: the cups load the tray "
                         "as a rigid payload, as in the plan's own tau_ff)")
+    p.add_argument("--compare-run", type=Path, default=None, metavar="DIR",
+                   help="a folder of `waiter run` on the same plan: OUT/hil_tracking.png then draws its "
+                        "tracking error against the one through CAN")
     p.set_defaults(func=cmd_replay)
 
     p = hsub.add_parser("replay-log", help="feed a recorded CAN log to the drives",
@@ -117,7 +121,7 @@ def cmd_replay(args) -> int:
     plan = _with_feedforward(plan, scenario, args)
     extra = {"scenario_sha256": scenario.sha256(), "plant_scenario_sha256": plant.sha256()}
     result = replay_plan(plant, plan, args.out, _config(args, _faults(args)), args.can_log, str(args.plan),
-                         extra=extra)
+                         extra=extra, compare_run=args.compare_run)
     _print_summary(result.summary)
     for line in failures(result.summary["checks"]):
         print(f"waiter hil replay: check failed: {line}", file=sys.stderr)

@@ -70,18 +70,18 @@ def plot_tracking(trace: dict, path: Path, t_e_s: float | None = None,
     axes = fig.subplots(2, 3, sharex=True)
     for j, ax in enumerate(axes.ravel()):
         ax.plot(t, err[:, j], color=COLORS[j], lw=1.3)
-        title = f"joint {j + 1}: max |e| {np.abs(err[:, j]).max():.3g} mrad via CAN"
+        title = f"joint {j + 1}, max |e|: CAN {np.abs(err[:, j]).max():.3g}"
         if direct is not None:
             ax.plot(direct[0], direct[1][:, j] * 1e3, color="k", lw=0.8, ls=(0, (3, 2)))
-            title += f", {1e3 * np.abs(direct[1][:, j]).max():.3g} direct"
+            title += f", direct {1e3 * np.abs(direct[1][:, j]).max():.3g}"
         if t_e_s is not None:
             ax.axvline(t_e_s, color="0.5", lw=0.8, ls=":")
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("t in s")
-    for ax in axes[:, 0]:
-        ax.set_ylabel(r"$e_{lag} = q_d - q$ in mrad")
+    for ax in axes.ravel():  # each joint on its own scale
+        ax.set_ylabel(r"$e_{lag} = q_d - q$ in mrad" if ax in axes[:, 0] else r"$e_{lag}$ in mrad")
     handles = [Line2D([], [], color=COLORS[0], lw=1.3, label="through CAN and the CiA 402 drives (colour per joint)")]
     if direct is not None:
         handles.append(Line2D([], [], color="k", lw=0.8, ls=(0, (3, 2)), label="direct on the plant (waiter run)"))
@@ -109,7 +109,8 @@ def drive_states(statusword: np.ndarray) -> list[list[str]]:
 def plot_drive_states(trace: dict, path: Path, t_e_s: float | None = None, events=(),
                       node_ids=(1, 2, 3, 4, 5, 6)) -> Path:
     """One bar per drive, coloured by its state in each bus cycle (decoded statusword), with a tick
-    at each of its state changes and a cross at each fault the drive recorded."""
+    at each of its state changes and a cross at each fault the drive recorded. The state a drive
+    was left in after the last cycle (the master's disable) is a short bar past the trace's end."""
     t0 = np.asarray(trace["cycle_t_s"], float)
     states = drive_states(trace["statusword"])
     cycle = float(np.median(np.diff(t0))) if len(t0) > 1 else 2e-3
@@ -127,6 +128,13 @@ def plot_drive_states(trace: dict, path: Path, t_e_s: float | None = None, event
                 present += [state] if state not in present else []
                 start = k
     rows = {node: row for row, node in enumerate(node_ids)}
+    span = float(t1[-1] - t0[0]) if len(t0) else 1.0
+    for e in sorted(events, key=lambda e: e["t_s"]):  # the last change after the trace, per drive
+        if e["node_id"] in rows and "->" in e["what"] and e["t_s"] >= t1[-1] - 1e-9:
+            after = e["what"].split("->")[-1].strip()
+            ax.barh(rows[e["node_id"]], 0.03 * span, left=t1[-1], height=0.6, color=STATE_COLORS.get(after, "k"),
+                    edgecolor="none")
+            present += [after] if after not in present else []
     changes = [(e["t_s"], rows[e["node_id"]]) for e in events if e["node_id"] in rows and "->" in e["what"]]
     faults = [(e["t_s"], rows[e["node_id"]]) for e in events if e["node_id"] in rows and _code(e) != 0]
     if changes:
@@ -137,6 +145,7 @@ def plot_drive_states(trace: dict, path: Path, t_e_s: float | None = None, event
         ax.axvline(t_e_s, color="k", lw=0.8, ls=":")
     ax.set_yticks(range(len(states)), [f"drive {n}" for n in node_ids[:len(states)]])
     ax.set_ylim(len(states) - 0.5, -0.5)
+    ax.set_xlim(t0[0] - 0.02 * span, t1[-1] + 0.05 * span)
     ax.set_xlabel("t in s")
     ax.set_ylabel("CAN node")
     ax.set_title("CiA 402 state of each drive, from the statusword of every bus cycle", fontsize=10)

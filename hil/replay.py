@@ -3,7 +3,8 @@
 ``replay_plan`` writes ``hil_trace.npz`` (the trace), ``hil.json`` (the run summary: the keys
 of ``run.json`` plus bus load, frame counts, drive faults and events) and the CAN log (candump
 ``.log`` by default, ``.asc``/``.blf`` by suffix). Everything is written, whole and atomically,
-also when the run ends in a fault or an exception: the log and the trace up to that point.
+also when the run ends in a fault or an exception: the log and the trace up to that point. Then
+it draws ``hil_tracking.png`` and ``hil_drive_states.png`` (``hil.plots``; about half a second).
 
 ``replay_log`` reads a log with ``can.LogReader`` (paced: through ``can.MessageSync``), feeds the
 frames the master sent (everything but the drives' own TPDOs, SDO responses, EMCY and
@@ -122,11 +123,18 @@ def write_outputs(rig: HilRig, out_dir: Path, log_path: Path, summary: dict) -> 
 
 def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_log: str | None = None,
                 plan_path: str | None = None, gains=None, progress: bool = True,
-                extra: dict | None = None) -> ReplayResult:
+                extra: dict | None = None, plots: bool = True,
+                compare_run: str | Path | None = None) -> ReplayResult:
     """Stream ``plan`` over the bus on the world ``scenario``; write the trace, hil.json (with
-    ``extra`` and the outcome's ``checks``) and the CAN log to ``out_dir``."""
+    ``extra`` and the outcome's ``checks``) and the CAN log to ``out_dir``, then (``plots``) the
+    figures of ``hil.plots``: hil_tracking.png, against the run ``waiter run`` wrote to the folder
+    ``compare_run`` if given, and hil_drive_states.png."""
     out_dir = Path(out_dir)
     log_path = _log_path(can_log, out_dir)
+    if compare_run is not None:
+        missing = [name for name in ("run_trace.npz", "run.json") if not (Path(compare_run) / name).is_file()]
+        if missing:
+            raise ReplayError(f"--compare-run {compare_run}: no {' or '.join(missing)} there (a `waiter run` folder)")
     model = scenario.robot_model(friction=False)
     check_plan(plan, model, scenario.limits.tau_max_nm, scenario.limits.qd_max_rad_s)
     with warnings.catch_warnings(record=True) as caught:
@@ -154,6 +162,10 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
         trace = write_outputs(rig, out_dir, log_path, summary)
     finally:
         rig.close()
+    if plots:
+        from .plots import plot_replay
+
+        plot_replay(trace, out_dir, plan.t_e, summary["drive_events"], compare_run, NODE_IDS)
     return ReplayResult(out_dir, summary, trace)
 
 

@@ -349,9 +349,10 @@ class WaiterOcp:
         stats = solver.stats()
         status = stats.get("return_status", "unknown")
         if status == "Maximum_WallTime_Exceeded":
-            raise PlanningTimeout(f"planning stopped at its wall-time limit max_wall_s = {self.options.max_wall_s:g} s: "
-                                  f"{stats.get('iter_count', progress.iterations)} IPOPT iterations on the {self._mode} "
-                                  f"OCP had not converged (nearly infeasible limits slow IPOPT down)")
+            iterations = stats.get("iter_count", progress.iterations)
+            raise PlanningTimeout(f"planning stopped at its wall-time limit max_wall_s = {self.options.max_wall_s:g} "
+                                  f"s: {iterations} IPOPT iterations on the {self._mode} OCP had not converged "
+                                  f"(nearly infeasible limits slow IPOPT down)")
         w = np.array(sol["x"]).ravel()
         self.last = {"w": w, "lam_x": np.array(sol["lam_x"]).ravel(), "lam_g": np.array(sol["lam_g"]).ravel(),
                      "mu": mu, "status": status, "success": bool(stats.get("success", False))}

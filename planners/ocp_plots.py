@@ -35,7 +35,7 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
         ax.plot(t, traj.qd[:, j] / lim.qd_max_rad_s[j], label=f"$\\dot q_{j + 1}$")
     ax.plot(t, x[:, 4] / max(np.abs(x[:, 4]).max(), 1e-12), "k--", label="$\\dot s$ / max")
     _limits(ax, margin)
-    _finish(ax, "joint velocities / $\\dot q_{max}$ (Fig. 4)", "normalized")
+    _finish(ax, "joint velocities / $\\dot q_{max}$ (Fig. 4)", "$\\dot q_j\\,/\\,\\dot q_{j,max}$, $\\dot s$ / max")
     paths.append(_save(fig, out_dir / "plan_velocities.png"))
 
     fig = _figure((8, 4.5))
@@ -43,7 +43,7 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     for j in range(6):
         ax.plot(t, traj.tau_ff[:, j] / lim.tau_max_nm[j], label=f"$Q_{{M{j + 1}}}$")
     _limits(ax, margin)
-    _finish(ax, "motor torques / $Q_{M,max}$ (Fig. 5)", "normalized")
+    _finish(ax, "motor torques / $Q_{M,max}$ (Fig. 5)", "$Q_{Mj}\\,/\\,Q_{Mj,max}$")
     paths.append(_save(fig, out_dir / "plan_torques.png"))
 
     forces = np.array([model.cup_specific_forces(*k) for k in zip(traj.q, traj.qd, traj.qdd)])
@@ -54,8 +54,8 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
         ax.plot(t, np.hypot(forces[:, i, 0], forces[:, i, 1]), label=f"$a_{{T,{i + 1}}}$")
         ax.plot(t, margin * scenario.cups.mu * forces[:, i, 2], "r--", label="0.9 $\\mu\\, a_z$")
         ax.plot(t, scenario.cups.mu * forces[:, i, 2], "r:", lw=0.8, label="$\\mu\\, a_z$")
-        ax.set_ylabel("m/s$^2$")
-        ax.legend(loc="upper right", fontsize=8)
+        ax.set_ylabel(f"cup {i + 1} in m/s$^2$")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)  # off the curves
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].set_title("cup tangential acceleration against the friction limit (Figs. 6-9)")
     np.atleast_1d(axes)[-1].set_xlabel("t in s")
@@ -67,10 +67,11 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     axes[0].set_ylabel("s")
     for j in range(3):
         axes[1].plot(t, np.degrees(x[:, 1 + j]), label=f"$q_{j + 4}$")
-    axes[1].set_ylabel("deg")
+    axes[0].set_ylabel("path parameter s")
+    axes[1].set_ylabel("wrist angles in deg")
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)  # off the curves
     axes[0].set_title("path parameter and wrist angles (Fig. 10)")
     axes[1].set_xlabel("t in s")
     paths.append(_save(fig, out_dir / "plan_path_wrist.png"))
@@ -79,12 +80,14 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     fig = _figure((8, 3.5))
     ax = fig.subplots()
     ax.plot(t, np.degrees(tilt), "k", label="tilt of the tray normal")
-    ax.set_ylabel("deg")
+    ax.set_ylabel("tilt of the tray normal in deg")
     ax2 = ax.twinx()
     ax2.plot(t, speed.max(1), "b", lw=0.8, label="max cup speed, m/s")
     ax2.plot(t, accel.max(1) / 10, "g", lw=0.8, label="max cup acceleration / 10, m/s$^2$")
-    ax.legend(loc="upper left", fontsize=8)
-    ax2.legend(loc="upper right", fontsize=8)
+    ax2.set_ylabel("cup speed in m/s, acceleration / 10 in m/s$^2$")
+    handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=8,
+              frameon=False)  # under the axes, off the curves
     ax.set_xlabel("t in s")
     ax.grid(alpha=0.3)
     ax.set_title("tray tilt and cup motion")
@@ -94,9 +97,9 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
 
 def _limits(ax, margin: float) -> None:
     for v in (margin, -margin):
-        ax.axhline(v, color="r", ls="--", lw=0.8)
+        ax.axhline(v, color="r", ls="--", lw=0.8, label=f"{100 * margin:.0f} % limit (planned)" if v > 0 else None)
     for v in (1.0, -1.0):
-        ax.axhline(v, color="r", ls=":", lw=0.8)
+        ax.axhline(v, color="r", ls=":", lw=0.8, label="limit" if v > 0 else None)
 
 
 def _finish(ax, title: str, ylabel: str) -> None:
@@ -104,7 +107,9 @@ def _finish(ax, title: str, ylabel: str) -> None:
     ax.set_xlabel("t in s")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8, ncol=4)
+    ncol = len(ax.get_legend_handles_labels()[1])
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), fontsize=8, ncol=ncol, frameon=False,
+              columnspacing=1.0, handlelength=1.6)  # in one row under the axes, off the curves
 
 
 def _figure(size: tuple[float, float]) -> Figure:

@@ -9,7 +9,6 @@ import sys
 import time
 import tomllib
 
-import numpy as np
 import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings

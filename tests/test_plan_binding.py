@@ -102,3 +102,13 @@ def test_hil_replay_judges_its_outcome_on_the_plans_world(bound_plan, tmp_path):
     summary = json.loads((tmp_path / "hil" / "hil.json").read_text())
     assert len(summary["max_cup_slip_m"]) == 3 and summary["ok"]
     assert summary["scenario_sha256"] == three.sha256()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty"])
+def test_a_damaged_plan_file_is_one_line(bound_plan, tmp_path, damage):
+    path, _ = bound_plan
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 3] if damage == "truncated" else b"")
+    result = cli("run", path, "--out", tmp_path / "run")
+    assert result.returncode == 2 and len(result.lines) == 1 and "not a readable .npz" in result.lines[0]
+    assert "Traceback" not in result.stderr

@@ -40,7 +40,7 @@ class GifConfig:
     size: tuple[int, int] = (560, 420)
     every_steps: int = 4
     speed: float = 1.0
-    distance_m: float = 2.2
+    distance_m: float = 1.8
     pitch_deg: float = -62.0
     yaw_offset_deg: float = 30.0
     hold_s: float = 1.0
@@ -101,9 +101,10 @@ def record_plan(plan, config: GifConfig = GifConfig(), feedforward: str = "nomin
         steps = int(np.ceil(plan.t_e / env.control_dt_s)) + 20
         for k in tqdm(range(steps), desc="GIF frames", unit="step", leave=False, disable=not progress):
             obs, _, terminated, truncated, _ = env.step(policy.act(obs))
-            if (k + 1) % config.every_steps == 0 or terminated or truncated:
+            done = terminated or truncated or k == steps - 1
+            if (k + 1) % config.every_steps == 0 or done:
                 snap(float(obs[0]))
-            if terminated or truncated:
+            if done:
                 break
     finally:
         env.close()

@@ -339,15 +339,17 @@ class Scenario:
     def _check_path(self) -> None:
         cp = self.path.control_points_m
         if self.path.degree < 1:
-            raise ScenarioError(f"{self.source}: path.degree must be >= 1 (1: straight segments), got {self.path.degree}")
+            raise ScenarioError(f"{self.source}: path.degree must be >= 1 (1: straight segments), "
+                                f"got {self.path.degree}")
         if self.path.degree >= len(cp):
             raise ScenarioError(f"{self.source}: path.degree = {self.path.degree} needs more than "
                                 f"{self.path.degree} control points, got {len(cp)}")
         try:
             model = self.robot_model(friction=False)
         except (ValueError, RuntimeError, IndexError) as exc:  # Pinocchio refuses the URDF
-            raise UrdfError(f"{self.source}: robot.urdf = {_show(self.robot.urdf)}: the robot model cannot be built from "
-                            f"it: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise UrdfError(f"{self.source}: robot.urdf = {_show(self.robot.urdf)}: the robot model cannot be "
+                            f"built from it: {first}") from None
         path = self.wrist_path()
         for s in np.linspace(0.0, 1.0, 401):
             try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,7 +176,7 @@ class Trajectory:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: np.array(data[k], float) for k in ARRAY_SHAPES if k in data}
                 text = {k: str(data[k]) for k in ("meta_json", "scenario_toml", "scenario_sha256") if k in data}
-        except (OSError, ValueError, EOFError, KeyError) as exc:
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
             raise PlanFileError(f"{path}: not a readable .npz trajectory ({type(exc).__name__}: {exc})") from None
         missing = [k for k in ARRAY_SHAPES if k not in arrays]
         if missing:
