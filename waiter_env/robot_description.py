@@ -72,11 +72,10 @@ def parse_urdf(text: str) -> ET.Element:
     return root
 
 
-def check_structure(root: ET.Element) -> None:
-    """Raise UrdfError unless the URDF has what the model needs: joints joint_1..joint_6 whose child
-    links carry an <inertial>, every <inertial> with a <mass> and an <inertia>, and a tray link with
-    a collision box."""
+def moving_links(root: ET.Element) -> list[ET.Element]:
+    """The <link> elements that joints joint_1..joint_6 move, in joint order."""
     links = {link.get("name"): link for link in root.findall("link")}
+    out = []
     for name in JOINT_NAMES:
         joint = root.find(f"./joint[@name='{name}']")
         if joint is None:
@@ -85,9 +84,18 @@ def check_structure(root: ET.Element) -> None:
         link = links.get(child.get("link") if child is not None else None)
         if link is None:
             raise UrdfError(f"the URDF's joint {name!r} names no existing child link")
+        out.append(link)
+    return out
+
+
+def check_structure(root: ET.Element) -> None:
+    """Raise UrdfError unless the URDF has what the model needs: joints joint_1..joint_6 whose child
+    links carry an <inertial>, every <inertial> with a <mass> and an <inertia>, and a tray link with
+    a collision box."""
+    for link in moving_links(root):
         if link.find("inertial") is None:
             raise UrdfError(f"the URDF's link {link.get('name')!r} has no <inertial>")
-    for link in links.values():
+    for link in root.findall("link"):
         if link.find("inertial") is not None:
             _check_inertial(link)
     tray_footprint(root)

@@ -36,7 +36,7 @@ import pinocchio as pin
 
 from .errors import ScenarioError
 from .friction import JointFriction
-from .robot_description import JOINT_NAMES, TRAY_LINK, parse_urdf
+from .robot_description import TRAY_LINK, moving_links, parse_urdf
 
 N = 6
 # TruthSpec.random's ranges (see the module docstring for where they come from)
@@ -138,22 +138,6 @@ def plate_inertia(mass_kg: float, size_m=TRAY_SIZE_M) -> np.ndarray:
 
 
 # --- the true URDF ----------------------------------------------------------------------------
-def moving_links(root: ET.Element) -> list[ET.Element]:
-    """The <link> elements that joints 1..6 move, in joint order."""
-    links = {link.get("name"): link for link in root.findall("link")}
-    out = []
-    for name in JOINT_NAMES:
-        joint = root.find(f"./joint[@name='{name}']")
-        if joint is None:
-            raise TruthError(f"the URDF has no joint {name!r}")
-        child = joint.find("child")
-        link = links.get(child.get("link") if child is not None else None)
-        if link is None:
-            raise TruthError(f"the URDF's joint {name!r} names no existing child link")
-        out.append(link)
-    return out
-
-
 def true_urdf(urdf_text: str, truth: TruthSpec) -> str:
     """The URDF text with the truth applied: the robot the plant simulates (without its cups)."""
     try:
