@@ -47,20 +47,19 @@ def stage_name(argv: list[str]) -> str:
 
 def main() -> None:
     stages: dict[str, float] = {}
-    call, gif = waiter_demo._call, waiter_demo.make_gif
+    gif = waiter_demo.make_gif
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         if waiter_cli.main(["plan", "--out", str(Path(tmp) / "plan_alone")]):
             raise SystemExit("waiter plan failed")
         plan_s = time.perf_counter() - t
-        waiter_demo._call = timed(call, stage_name, stages)
         waiter_demo.make_gif = timed(gif, lambda *_: "gif", stages)
         try:
             t = time.perf_counter()
-            code = waiter_cli.main(["demo", "--logs", str(Path(tmp) / "logs")])
+            _, code = waiter_demo.run_demo(Path(tmp) / "logs", cli=timed(waiter_cli.main, stage_name, stages))
             demo_s = time.perf_counter() - t
         finally:
-            waiter_demo._call, waiter_demo.make_gif = call, gif
+            waiter_demo.make_gif = gif
     stages["rest"] = demo_s - sum(stages.values())
     print(f"waiter demo {demo_s:.1f} s, {demo_s / plan_s:.1f} x one waiter plan ({plan_s:.1f} s); "
           + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items()))

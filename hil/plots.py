@@ -14,17 +14,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from waiter_env.atomic import atomic_path
+from waiter_env.figures import new_figure, save_png
 
 from . import cia402
 
 COLORS = ("C0", "C1", "C2", "C3", "C4", "C5")
-DPI = 110
 STATE_COLORS = {  # CiA 402 state: its colour, in the legend's order
     cia402.OPERATION_ENABLED: "tab:green", cia402.SWITCHED_ON: "tab:cyan",
     cia402.READY_TO_SWITCH_ON: "tab:blue", cia402.SWITCH_ON_DISABLED: "0.6",
@@ -166,14 +163,9 @@ def _code(event: dict) -> int:
     return int(code, 16) if isinstance(code, str) else int(code)
 
 
-def _figure(size: tuple[float, float]) -> Figure:
-    """A figure on its own Agg canvas: pyplot and matplotlib's global backend stay untouched."""
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+def _figure(size: tuple[float, float]):
+    return new_figure(size)
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=DPI, format="png")
-    return path
+def _save(fig, path):
+    return save_png(fig, path)

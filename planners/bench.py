@@ -41,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from waiter_env.atomic import atomic_path, write_json
+from waiter_env.figures import new_figure, save_png
 from waiter_env.control import with_cup_payload
 from waiter_env.env import EnvConfig, WaiterEnv
 from waiter_env.errors import WaiterError
@@ -462,15 +463,11 @@ def write_report(out: Path, episodes, rows, family_rows, md: str, meta: dict, va
 def plot_bench(family_rows: list, path: Path) -> None:
     """Bars per method and family: success rate, mean t_e, worst slip, mean energy (PNG; drawn on
     its own Agg canvas, matplotlib's global backend is left alone)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     methods = list(dict.fromkeys(r["method"] for r in family_rows))
     families = list(dict.fromkeys(r["family"] for r in family_rows))
     panels = (("success_rate", "success rate"), ("t_e_mean_s", "mean t_e (s)"),
               ("max_slip_mm", "max cup slip (mm)"), ("energy_mean_nm2s", "mean ∫τ² dt (N²m²s)"))
-    fig = Figure(figsize=(14, 3.8))
-    FigureCanvasAgg(fig)
+    fig = new_figure((14, 3.8), constrained=False)
     axes = fig.subplots(1, len(panels))
     width = 0.8 / len(families)
     x = np.arange(len(methods))
@@ -483,5 +480,4 @@ def plot_bench(family_rows: list, path: Path) -> None:
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path)

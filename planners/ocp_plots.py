@@ -10,10 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from waiter_env.atomic import atomic_path
+from waiter_env.figures import new_figure, save_png
 from waiter_env.model import RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory
@@ -112,14 +110,9 @@ def _finish(ax, title: str, ylabel: str) -> None:
               columnspacing=1.0, handlelength=1.6)  # in one row under the axes, off the curves
 
 
-def _figure(size: tuple[float, float]) -> Figure:
-    """A figure on its own Agg canvas: pyplot and matplotlib's global backend stay untouched."""
-    fig = Figure(figsize=size)
-    FigureCanvasAgg(fig)
-    return fig
+def _figure(size: tuple[float, float]):
+    return new_figure(size, constrained=False)
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    return path
+def _save(fig, path):
+    return save_png(fig, path, tight=True)

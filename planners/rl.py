@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 import waiter_env
 from waiter_env.atomic import atomic_path, write_json
+from waiter_env.figures import new_figure, save_png
 from waiter_env.env import EnvConfig, WaiterEnv
 from waiter_env.env_reward import RewardConfig
 from waiter_env.errors import WaiterError
@@ -278,11 +279,7 @@ def write_outputs(result: TrainResult, config: TrainConfig, out: Path) -> None:
 def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -> None:
     """Episode return against environment steps, with a 20-episode running mean (PNG; drawn on its
     own Agg canvas, matplotlib's global backend is left alone)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7, 4))
-    FigureCanvasAgg(fig)
+    fig = new_figure((7, 4), constrained=False)
     ax = fig.subplots()
     if len(returns):
         ax.plot(steps, returns, ".", ms=3, alpha=0.4, label="episode return")
@@ -295,8 +292,7 @@ def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path)
 
 
 # --- the trained policy as a waiter_env Policy ---------------------------------------------

@@ -260,3 +260,15 @@ def test_identify_recovers_a_seeded_truth(tmp_path):
     assert doc["truth"]["spec"]["mass_factors"] == pytest.approx(drawn.mass_factors.tolist())
     assert doc["base_param_rel_error"] == pytest.approx(b["rel_error"])
     assert (tmp_path / "plant.urdf").read_text().count("<link") >= 8
+
+
+def test_identify_judges_its_verification(capsys):
+    """`waiter identify` exits 1, naming the joint, when the model misses 1 % of Q_max or does no
+    better than the nominal model."""
+    from planners.identification.cli import judge
+
+    assert judge([0.002] * 6, [0.01] * 6) == 0
+    assert judge([0.002, 0.02, 0.002, 0.002, 0.002, 0.002], [0.03] * 6) == 1
+    assert judge([0.002] * 5 + [0.004], [0.01] * 5 + [0.003]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and "joint 2" in lines[0] and "joint 6" in lines[1]

@@ -9,15 +9,13 @@ import json
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from .atomic import atomic_path
+from .figures import new_figure, save_png
 from .run import RunTrace
 
 COLORS = ("C0", "C1", "C2", "C3", "C4", "C5")
-DPI = 110
 KIND_STYLE = {  # feed-forward kind: (legend label, colour), drawn in this order
     "none": ("PD alone", "tab:red"),
     "nominal": ("nominal feed-forward + PD", "tab:orange"),
@@ -125,13 +123,9 @@ def _error_limits(ax, errors: list[np.ndarray]) -> None:
     ax.set_ylim(max(ERROR_FLOOR_RAD, min(peaks) * 1e-4), top * 2)
 
 
-def _figure(size: tuple[float, float]) -> Figure:
-    """A figure on its own Agg canvas: pyplot and matplotlib's global backend stay untouched."""
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+def _figure(size: tuple[float, float]):
+    return new_figure(size)
 
 
-def _save(fig: Figure, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=DPI, format="png")
+def _save(fig, path):
+    return save_png(fig, path)

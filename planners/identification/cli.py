@@ -101,7 +101,23 @@ def cmd_identify(args) -> int:
           + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error"]) + "; nominal model "
           + " ".join(f"{100 * e:.2f}%" for e in v["rel_rms_error_nominal"]))
     print(f"wrote {json_path} and {png_path} in {result.wall_time_s['total']:.1f} s")
-    return 0
+    return judge(v["rel_rms_error"], v["rel_rms_error_nominal"])
+
+
+VERIFIED_MAX_REL_RMS = 0.01  # the identified model's target: 1 % of Q_max RMS on every joint
+
+
+def judge(err, err_nominal) -> int:
+    """Exit 1, naming the joint, if the identified model misses 1 % of Q_max on the verification
+    run or does no better than the nominal model."""
+    import sys
+
+    bad = [j for j, (e, n) in enumerate(zip(err, err_nominal)) if e > VERIFIED_MAX_REL_RMS or e >= n]
+    for j in bad:
+        print(f"waiter identify: check failed: joint {j + 1}: identified RMS error {100 * err[j]:.2f} % of Q_max "
+              f"(limit {100 * VERIFIED_MAX_REL_RMS:.0f} %, nominal model {100 * err_nominal[j]:.2f} %)",
+              file=sys.stderr)
+    return 1 if bad else 0
 
 
 def source_line(source: dict) -> str:

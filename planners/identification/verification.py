@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from waiter_env.atomic import atomic_path
+from waiter_env.figures import new_figure, save_png
 
 from .base_parameters import BaseParameters
 from .measurement import ProcessedData
@@ -147,15 +147,8 @@ def _legend_below(fig, axes) -> None:
 
 
 def _figure(size: tuple[float, float]):
-    """A figure on its own Agg canvas: matplotlib's global backend is left alone."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+    return new_figure(size)
 
 
-def _save(fig, path: str | Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+def _save(fig, path):
+    return save_png(fig, path)
