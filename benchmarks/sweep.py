@@ -4,11 +4,14 @@ Runs `waiter bench --methods planner --families randomized --episodes N` twice i
 once serially and once with `--ray` (a local Ray with every CPU of the machine), and prints one
 JSON object as its last line:
 - serial_s, ray_s: wall time of each command, Python start-up and imports included in both, Ray's
-  start-up and shutdown included in ray_s;
+  start-up and shutdown included in ray_s; each run starts with an empty compiled-OCP cache
+  (its own WAITER_CACHE_DIR), so both compile the planner's C code;
 - speedup = serial_s / ray_s (target >= 1.6 on the project's 2-core machine);
 - rows_identical: the two bench.csv files are equal;
 - worker_rss_mb: the largest peak resident memory (VmHWM) of a Ray worker, MB;
-- plans_per_worker: the OCPs each worker built and compiled (one per distinct scenario it planned);
+- plans_per_worker: the motions each worker planned (one per distinct scenario);
+- ocps_compiled_per_worker: the OCPs each worker built and compiled (1: the draws differ only in
+  the OCP's parameters, mu, the cup points and the payload);
 - load_before, load_after: the 1-minute load average around the measurement, cpus: os.cpu_count();
 - parallel_capacity: how many times one CPU-bound process's work two processes get done at once
   right before the runs (2.0 on an idle 2-core machine; below, other work shares the cores and no
@@ -50,8 +53,9 @@ def parallel_capacity() -> float:
 def timed_bench(out: Path, episodes: int, *extra: str) -> float:
     cmd = [sys.executable, "-m", "waiter_cli", "bench", "--methods", "planner", "--families", "randomized",
            "--episodes", str(episodes), "--seed", "0", "--out", str(out), *extra]
+    env = {**os.environ, "WAITER_CACHE_DIR": str(out) + "_jit"}  # each run compiles its OCP afresh
     start = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
     if res.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({res.returncode}): {res.stderr.strip().splitlines()[-1:]}")
@@ -72,6 +76,7 @@ def main() -> None:
               "speedup": round(serial_s / ray_s, 2), "rows_identical": same,
               "worker_rss_mb": round(executor["worker_peak_rss_mb"], 1),
               "plans_per_worker": [w["motions_built"].get("planner", 0) for w in executor["workers"].values()],
+              "ocps_compiled_per_worker": [w["ocps_built"] for w in executor["workers"].values()],
               "episodes_per_worker": [w["episodes"] for w in executor["workers"].values()],
               "retries": executor["retries"], "cpus": os.cpu_count(),
               "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2),

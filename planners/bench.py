@@ -47,6 +47,7 @@ import io
 import json
 import sys
 import tempfile
+from functools import partial
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
@@ -332,6 +333,8 @@ class Methods:
         self.built: dict = {}
         self._models: dict = {}  # the RL policies, loaded when first asked for
         self._naive_found: tuple | None = None
+        from .ocp_nlp import TranscriptionCache
+        self.transcriptions = TranscriptionCache()  # one compiled OCP serves every draw
 
     @property
     def _rl_model(self):
@@ -406,10 +409,10 @@ class Methods:
         policy = PlannedTrajectoryPolicy(traj, env.control_dt_s, scenario=known)
         return policy, policy.reset_options()
 
-    @staticmethod
-    def _plan(known: Scenario) -> Trajectory:
+    def _plan(self, known: Scenario) -> Trajectory:
         from .ocp import OcpOptions, plan
-        return plan(known, known.robot_model(), OcpOptions(progress=False, level_check=False))
+        return plan(known, known.robot_model(), OcpOptions(progress=False, level_check=False),
+                    transcriptions=self.transcriptions)
 
     @staticmethod
     def _toppra(known: Scenario) -> Trajectory:
@@ -560,18 +563,30 @@ def run_bench(config: BenchConfig, out: str | Path, cluster=None) -> BenchReport
     start = time.perf_counter()
     nominal = load_scenario(config.scenario)
     variants = draw_variants(config, nominal)
-    for v in variants:  # the record of each draw's feed-forward model
-        controller_model(variant_scenarios(nominal, v)[0],
-                         out / "variants" / f"{v.family}_{v.index:03d}_controller.json")
     specs = [(v, m) for v in variants for m in config.methods]
+    records = partial(write_controller_records, nominal, variants, out / "variants")
+    report = partial(bench_report, config, nominal, variants, out, start)
     if cluster is None:
+        records()
         episodes = []
         for v, method in tqdm(specs, desc="bench", unit="episode", disable=not config.progress):
             episodes.append(run_episode_spec(config, nominal, v, method))
-        executor = {"executor": "serial", "retries": 0, "motions_built": dict(worker_methods(config, nominal).built)}
-    else:
-        # the cluster gets this module: planners.cluster does not import planners.bench, nor it cluster
-        episodes, executor = cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs)
+        methods = worker_methods(config, nominal)
+        return report(episodes, {"executor": "serial", "retries": 0, "motions_built": dict(methods.built),
+                                 "ocps_built": methods.transcriptions.built})
+    # the cluster gets this module: planners.cluster does not import planners.bench, nor it cluster
+    return cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs, prepare=records, finish=report)
+
+
+def write_controller_records(nominal: Scenario, variants: list, folder: Path) -> None:
+    """The record of each draw's feed-forward model, ``folder/<family>_<index>_controller.json``."""
+    for v in variants:
+        controller_model(variant_scenarios(nominal, v)[0], folder / f"{v.family}_{v.index:03d}_controller.json")
+
+
+def bench_report(config: BenchConfig, nominal: Scenario, variants: list, out: Path, start: float,
+                 episodes: list, executor: dict) -> BenchReport:
+    """Aggregate the episodes and write the report files (``run_bench``)."""
     naive_T, naive_check = naive_for(config, nominal) if "naive" in config.methods else (None, None)
     rows = [aggregate([e for e in episodes if e.method == m], m, "all") for m in config.methods]
     family_rows = [aggregate([e for e in episodes if e.method == m and e.family == f], m, f)

@@ -29,6 +29,7 @@ import socket
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -89,9 +90,9 @@ class ClusterConfig:
         if self.object_store_mb < 80:  # Ray refuses less than 75 MiB
             raise ClusterError(f"object_store_mb must be >= 80, got {self.object_store_mb}")
 
-    def run_bench_episodes(self, bench, config, nominal, specs: list) -> tuple[list, dict]:
+    def run_bench_episodes(self, bench, config, nominal, specs: list, prepare=None, finish=None):
         """``run_bench_episodes`` on this cluster (what ``planners.bench.run_bench`` calls)."""
-        return run_bench_episodes(bench, config, nominal, specs, self)
+        return run_bench_episodes(bench, config, nominal, specs, self, prepare, finish)
 
 
 def _check_reachable(address: str, timeout_s: float) -> None:
@@ -185,53 +186,76 @@ def bench_episode_task(bench, config, nominal, variant, method: str, policies: d
     attempt = ledger.begin.remote(key)
     config = _local_policies(config, policies)
     episode = run_episode_spec(config, nominal, variant, method)
+    methods = worker_methods(config, nominal)
     return episode, {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(), "rss_mb": peak_rss_mb(),
-                     "motions_built": dict(worker_methods(config, nominal).built)}, attempt
+                     "motions_built": dict(methods.built), "ocps_built": methods.transcriptions.built}, attempt
 
 
 def _episode_name(variant, method: str) -> str:
     return f"{method} on {variant.family} draw {variant.index}"
 
 
-def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig) -> tuple[list, dict]:
+def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig, prepare=None, finish=None):
     """The bench's episodes ``specs`` [(Variant, method)] as Ray tasks (``bench``: the module
     ``planners.bench``), in the order of ``specs``, and what happened: retries, workers, their
-    peak memory."""
-    with ray_session(cluster, "waiter bench --ray") as ray:
-        start = time.perf_counter()
-        ledger = ray.remote(num_cpus=0)(AttemptLedger).remote()
-        task = ray.remote(num_cpus=1, max_retries=cluster.max_retries)(bench_episode_task)
-        config_ref, nominal_ref, policies = ray.put(config), ray.put(nominal), ray.put(_policy_files(config))
-        refs = {task.remote(bench, config_ref, nominal_ref, v, m, policies, ledger, f"{i}:{m}:{v.family}:{v.index}"): i
-                for i, (v, m) in enumerate(specs)}
-        cpus = ray.cluster_resources().get("CPU", 0.0)
-        episodes, infos = [None] * len(specs), [None] * len(specs)
-        retried = []
-        pending = list(refs)
-        with tqdm(total=len(specs), desc="bench (ray)", unit="episode", disable=not config.progress) as bar:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    i = refs[ref]
-                    episodes[i], infos[i], attempt = _result(ray, ref, _episode_name(*specs[i]), cluster)
-                    infos[i]["attempt"] = ray.get(attempt)
-                    if infos[i]["attempt"] > 0:
-                        retried.append(_episode_name(*specs[i]))
-                        bar.set_postfix(retries=len(retried), refresh=False)
-                    bar.update(1)
-        wall = time.perf_counter() - start
+    peak memory; ``finish(episodes, executor)`` of them if given, else the pair.
+
+    Ray's start and its shutdown are mostly waiting, so the driver's own work runs meanwhile, in
+    a thread: ``prepare()`` while Ray starts, ``finish`` while it shuts down."""
+    with ThreadPoolExecutor(1, thread_name_prefix="waiter-driver") as driver:
+        prepared = driver.submit(prepare) if prepare is not None else None
+        with ray_session(cluster, "waiter bench --ray") as ray:
+            if prepared is not None:
+                prepared.result()
+            episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster)
+            cpus = ray.cluster_resources().get("CPU", 0.0)
+            executor = _executor(cluster, cpus, infos, retried, wall)
+            if finish is None:
+                return episodes, executor
+            finished = driver.submit(finish, episodes, executor)
+        return finished.result()
+
+
+def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig):
+    """Each episode a task, retried after its worker died: (episodes, infos, retried names, wall s)."""
+    start = time.perf_counter()
+    ledger = ray.remote(num_cpus=0)(AttemptLedger).remote()
+    task = ray.remote(num_cpus=1, max_retries=cluster.max_retries)(bench_episode_task)
+    config_ref, nominal_ref, policies = ray.put(config), ray.put(nominal), ray.put(_policy_files(config))
+    refs = {task.remote(bench, config_ref, nominal_ref, v, m, policies, ledger, f"{i}:{m}:{v.family}:{v.index}"): i
+            for i, (v, m) in enumerate(specs)}
+    episodes, infos = [None] * len(specs), [None] * len(specs)
+    retried = []
+    pending = list(refs)
+    with tqdm(total=len(specs), desc="bench (ray)", unit="episode", disable=not config.progress) as bar:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = refs[ref]
+                episodes[i], infos[i], attempt = _result(ray, ref, _episode_name(*specs[i]), cluster)
+                infos[i]["attempt"] = ray.get(attempt)
+                if infos[i]["attempt"] > 0:
+                    retried.append(_episode_name(*specs[i]))
+                    bar.set_postfix(retries=len(retried), refresh=False)
+                bar.update(1)
+    return episodes, infos, retried, time.perf_counter() - start
+
+
+def _executor(cluster: ClusterConfig, cpus: float, infos: list, retried: list, wall: float) -> dict:
+    """What the bench reports of its Ray run: retries, each worker's episodes, memory and builds."""
     workers: dict = {}
     for info in infos:
         w = workers.setdefault(f"{info['node'][:8]}:{info['pid']}", {"episodes": 0, "peak_rss_mb": 0.0})
         w["episodes"] += 1
         w["peak_rss_mb"] = max(w["peak_rss_mb"], info["rss_mb"])
+        w["ocps_built"] = max(w.get("ocps_built", 0), info["ocps_built"])  # compiled OCPs (transcriptions)
         built = w.setdefault("motions_built", {})
         for method, n in info["motions_built"].items():  # counts so far when the episode ended: keep the last
             built[method] = max(built.get(method, 0), n)
-    return episodes, {"executor": "ray", "address": cluster.address or "local", "cluster_cpus": cpus,
-                      "max_retries": cluster.max_retries, "retries": len(retried), "retried": retried,
-                      "tasks_wall_s": wall, "workers": workers,
-                      "worker_peak_rss_mb": max((w["peak_rss_mb"] for w in workers.values()), default=0.0)}
+    return {"executor": "ray", "address": cluster.address or "local", "cluster_cpus": cpus,
+            "max_retries": cluster.max_retries, "retries": len(retried), "retried": retried,
+            "tasks_wall_s": wall, "workers": workers,
+            "worker_peak_rss_mb": max((w["peak_rss_mb"] for w in workers.values()), default=0.0)}
 
 
 def _result(ray, ref, name: str, cluster: ClusterConfig):

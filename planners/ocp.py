@@ -28,15 +28,15 @@ from tqdm import tqdm
 
 from waiter_env.control import with_cup_payload
 from waiter_env.errors import UnreachableError, WaiterError
-from waiter_env.robot.model import RobotModel
+from waiter_env.robot.model import N_LINK_PARAMS, RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, dense_grid, joint_trajectory, sample_chain
 
 from .ocp_check import check_trajectory, node_times
 from .ocp_feasibility import holding_violation
 from .ocp_interrupt import interruptible
-from .ocp_nlp import U_DIM, X_DIM, NodeModel, Transcription
-from .symbolic import SymbolicPath, SymbolicRobot, joint_motion, level_joint_motion
+from .ocp_nlp import U_DIM, X_DIM, NodeModel, TranscriptionCache
+from .symbolic import Load, SymbolicPath, SymbolicRobot, joint_motion, level_joint_motion
 from .toppra_baseline import BaselineError, LevelTrayPath, LevelTrayPlan, plan_level_tray
 
 G_CONE_SCALE = 9.81  # m/s^2, scales the friction-cone rows to O(1)
@@ -132,9 +132,13 @@ class WaiterOcp:
         scenario: path, cups, limits and OCP settings.
         model: the robot model (nominal or identified); ``scenario.robot_model()`` if None.
         options: ``OcpOptions``.
+        transcriptions: where to find (and keep) the transcription with its compiled C; the cup
+            points, the payload and mu are parameters, so one serves every draw of a randomized
+            family. None: built for this OCP alone.
     """
 
-    def __init__(self, scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None):
+    def __init__(self, scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
+                 transcriptions: TranscriptionCache | None = None):
         t0 = time.perf_counter()
         self.scenario = scenario
         self.model = model or scenario.robot_model()
@@ -154,8 +158,12 @@ class WaiterOcp:
         # the level-tray OCP moves s only: its decision states are (s, s_dot, s_ddot)
         x_free = np.arange(X_DIM) if self.options.tilt else np.array([0, 4, 8])
         u_free = np.arange(U_DIM) if self.options.tilt else np.array([0])
-        self.nlp = Transcription(self._node_model(), self.n, self.k_jerk, x_free, u_free, self.n_cups,
-                                 compile_nodes=self.options.compile)
+        load = self.robot.load()  # the cups and the payload enter as parameters: one compiled OCP for all
+        self.load_parameters = np.concatenate([load.cup_points_m.ravel("F"), load.last_body])
+        self.n_params = self.n_cups + len(self.load_parameters)
+        cache = transcriptions if transcriptions is not None else TranscriptionCache(size=1)
+        self.nlp = cache.get(self._node_model(), self.n, self.k_jerk, x_free, u_free, self.n_params,
+                             compile_nodes=self.options.compile)
         self._solvers = {}
         self.deadline = None  # time.perf_counter() by which every solve must end (plan() sets it)
         self.tighten = self._no_tightening()
@@ -172,8 +180,9 @@ class WaiterOcp:
         """Node constraints (eqs. 24-26 and the acceleration limits) as one SX function of x (12,)."""
         x = ca.SX.sym("x", X_DIM)
         mu = ca.SX.sym("mu", self.n_cups)  # the planning friction coefficient of each cup
+        load = Load(ca.SX.sym("cup_points", 3, self.n_cups), ca.SX.sym("last_body", N_LINK_PARAMS))
         q, qd, qdd = self._node_motion(x)
-        tau, cups, R_IE = self.robot.dynamics_and_cups(q, qd, qdd, self.options.coulomb_smoothing_rad_s)
+        tau, cups, R_IE = self.robot.dynamics_and_cups(q, qd, qdd, self.options.coulomb_smoothing_rad_s, load)
         eps = self.options.cone_smoothing_m_s2
         cone = [(ca.sqrt(cups[0, i] ** 2 + cups[1, i] ** 2 + eps**2) - mu[i] * cups[2, i]) / G_CONE_SCALE
                 for i in range(self.n_cups)]  # eq. (18) with f_z > eps / mu implied
@@ -185,7 +194,8 @@ class WaiterOcp:
         self.node_rows = {"joint_velocity": slice(0, 6), "wrist_acceleration": slice(6, 9),
                           "torque": slice(9, 15), "non_slip": slice(15, 15 + self.n_cups)}
         self.motion_function = ca.Function("motion", [x], [q, qd, qdd], {"cse": True})
-        return NodeModel(ca.Function("node", [x, mu], [g], {"cse": True}),
+        p = ca.vertcat(mu, ca.vec(load.cup_points_m), load.last_body)
+        return NodeModel(ca.Function("node", [x, p], [g], {"cse": True}),
                          ca.Function("tray_normal_xy", [x], [R_IE[0:2, 2]], {"cse": True}))
 
     def _solver(self, warm: bool, wall_s: float | None = None):
@@ -193,7 +203,7 @@ class WaiterOcp:
         if self._solvers.get(key, (None, None, wall_s))[2] != wall_s:
             del self._solvers[key]  # IPOPT takes its wall-time limit when the solver is built (~10 ms)
         if key not in self._solvers:
-            progress = _Progress(self.nlp.n_w, self.nlp.n_g, self.n_cups)
+            progress = _Progress(self.nlp.n_w, self.nlp.n_g, self.n_params)
             ipopt = {"print_level": 0, "max_iter": self.options.max_iter, "tol": self.options.tol,
                      "mu_init": self.options.mu_init, "barrier_tol_factor": self.options.barrier_tol_factor,
                      "max_hessian_perturbation": self.options.max_hessian_perturbation,
@@ -256,8 +266,11 @@ class WaiterOcp:
         ubg = np.concatenate([np.zeros(self.nlp.n_defects), np.tile(row_hi, n + 1), np.zeros(2)])
         if not self.options.tilt:
             lbg[-2:], ubg[-2:] = -inf, inf  # level by construction
-        p = m * self.contact_coefficients(mu) * t["non_slip"]
-        return lbw, ubw, lbg, ubg, p
+        return lbw, ubw, lbg, ubg, self.parameters(m * self.contact_coefficients(mu) * t["non_slip"])
+
+    def parameters(self, cone: np.ndarray) -> np.ndarray:
+        """The NLP's parameter vector: each cup's cone coefficient (n_cups,), then this OCP's load."""
+        return np.concatenate([cone, self.load_parameters])
 
     def contact_coefficients(self, mu: float) -> np.ndarray:
         """(n_cups,) each cup's cone coefficient: min(mu, r / h_com), so that one cone of eq. (18)
@@ -307,7 +320,7 @@ class WaiterOcp:
         if self.options.tilt:
             x[1:4] = self.wrist_start
         xs = x[self.nlp.x_free] / self.nlp.x_scale
-        g = np.array(self.nlp.g_node(xs, self.margin * self.contact_coefficients(mu))).ravel()
+        g = np.array(self.nlp.g_node(xs, self.parameters(self.margin * self.contact_coefficients(mu)))).ravel()
         for family, rows in self.node_rows.items():
             values = g[rows]
             bad = np.flatnonzero(values > 0 if family == "non_slip" else np.abs(values) > 1.0)
@@ -428,7 +441,8 @@ def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
 
 
 def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
-         on_solved: Callable[[Trajectory], None] | None = None) -> Trajectory:
+         on_solved: Callable[[Trajectory], None] | None = None,
+         transcriptions: TranscriptionCache | None = None) -> Trajectory:
     """Plan the time-optimal waiter motion for a scenario (paper Sect. 3).
 
     Returns a Trajectory with the dense grid, tau_ff and ``meta`` (the plan.json content: scenario,
@@ -442,6 +456,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
 
     ``on_solved(trajectory)`` is called with the motion once the OCP is solved, before the
     level-tray check; its ``meta`` is filled in afterwards (``waiter plan`` draws meanwhile).
+    ``transcriptions``: a cache that keeps the compiled OCP for the next plan (``WaiterOcp``).
     """
     options = options or OcpOptions()
     model = model or scenario.robot_model()
@@ -456,7 +471,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     try:
         if baseline is None and (violation := holding_violation(scenario, model)) is not None:
             raise PlanningError(violation.message())
-        ocp = WaiterOcp(scenario, model, options)
+        ocp = WaiterOcp(scenario, model, options, transcriptions)
         ocp.deadline = deadline
         ocp.check_start()
         reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))

@@ -11,9 +11,13 @@ through the mapped MX graph; compiled to C they are about ten times cheaper agai
 """
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import os
 import shutil
 import subprocess
 import tempfile
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +34,8 @@ U_SCALE = np.array([100.0, 500.0, 500.0, 500.0])
 class NodeModel:
     """The per-node pieces the transcription needs, as CasADi SX functions of the full state x (12,).
 
-    constraints(x, mu) -> g (n_rows,); end_rows(x) -> (2,) tray normal x, y components.
+    constraints(x, p) -> g (n_rows,) with the parameter vector p (mu per cup, the load);
+    end_rows(x) -> (2,) tray normal x, y components.
     """
 
     constraints: ca.Function
@@ -51,7 +56,7 @@ class Transcription:
         n: shooting intervals; k_jerk: the weight of u^T u (eq. 23).
         x_free, u_free: which of the 12 states / 4 inputs are decision variables (the level-tray
             OCP moves s only); the others are identically 0.
-        n_params: length of the parameter vector passed to ``node.constraints`` (mu per cup).
+        n_params: length of the parameter vector passed to ``node.constraints``.
         compile_nodes: compile the three per-node functions to C (about 10x faster than CasADi's
             virtual machine, about 1 s of gcc -O0); falls back to the virtual machine without a
             C compiler.
@@ -180,25 +185,141 @@ class Transcription:
         return float(w[0]), X, U
 
 
-def compile_functions(functions: list[ca.Function], flags: tuple[str, ...] = ("-O0",)) -> list[ca.Function] | None:
+class TranscriptionCache:
+    """Transcriptions kept by what they compute, the last ``size`` of them.
+
+    The key is the serialized node functions (every constant of the robot, the path and the
+    limits is in them) with the transcription's settings, so two OCPs that differ only in their
+    parameters (mu, the cup points, the payload) share one transcription and its compiled C:
+    a bench worker compiles once for a whole randomized family.
+    """
+
+    def __init__(self, size: int = 4):
+        if size < 1:
+            raise ValueError(f"TranscriptionCache size must be >= 1, got {size}")
+        self.size = size
+        self.built = 0  # transcriptions built (and compiled) so far
+        self._items: OrderedDict = OrderedDict()
+
+    @staticmethod
+    def key(node: NodeModel, *settings) -> str:
+        digest = hashlib.sha256(repr(settings).encode())
+        for f in (node.constraints, node.end_rows):
+            digest.update(f.serialize().encode())
+        return digest.hexdigest()
+
+    def get(self, node: NodeModel, n: int, k_jerk: float, x_free, u_free, n_params: int,
+            compile_nodes: bool = True) -> "Transcription":
+        """The transcription of these arguments: kept, or built now (``Transcription``'s arguments)."""
+        key = self.key(node, n, k_jerk, np.asarray(x_free).tolist(), np.asarray(u_free).tolist(), n_params,
+                       compile_nodes)
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        built = Transcription(node, n, k_jerk, x_free, u_free, n_params, compile_nodes)
+        self.built += 1
+        self._items[key] = built
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return built
+
+
+JIT_CACHE_FILES = 60  # compiled libraries kept in the cache folder, the newest
+
+
+def jit_cache_dir() -> Path:
+    """Where compiled node functions are kept: $WAITER_CACHE_DIR, else $XDG_CACHE_HOME/waiter/jit
+    (~/.cache/waiter/jit)."""
+    if os.environ.get("WAITER_CACHE_DIR"):
+        return Path(os.environ["WAITER_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "waiter" / "jit"
+
+
+def compile_functions(functions: list[ca.Function], flags: tuple[str, ...] = ("-O0",),
+                      cache_dir: Path | None = None) -> list[ca.Function] | None:
     """The functions generated as C, compiled with the system's cc and loaded back; None if no cc.
 
     Each function is its own library, all compiled at once (parallel gcc processes). The libraries
-    live in a temporary folder that is removed once loaded (the loaded mappings stay valid).
+    are kept in ``cache_dir`` (default ``jit_cache_dir()``) under the hash of their C source, the
+    compiler, its flags and CasADi's version, so the next process that needs the same code (the
+    next ``waiter plan``, another bench worker on the machine) loads it instead of compiling. A
+    lock file lets one of several processes compile while the others wait for it. Without a
+    writable cache folder they are compiled in a temporary one, as before.
     """
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         return None
     with tempfile.TemporaryDirectory(prefix="waiter_jit_") as tmp:
-        jobs = []
-        for f in functions:
-            source, library = Path(tmp) / f"{f.name()}.c", Path(tmp) / f"{f.name()}.so"
-            gen = ca.CodeGenerator(source.name, {"with_header": False})
-            gen.add(f)
-            gen.generate(str(tmp) + "/")
-            jobs.append((f, library, subprocess.Popen([cc, "-fPIC", "-shared", *flags, str(source), "-o", str(library),
-                                                       "-lm"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
-        codes = [job.wait() for _, _, job in jobs]
-        if any(codes):
-            return None
-        return [ca.external(f.name(), str(library)) for f, library, _ in jobs]
+        sources = [_generate(f, Path(tmp)) for f in functions]
+        key = hashlib.sha256(repr((cc, flags, ca.__version__)).encode())
+        for source in sources:
+            key.update(source.read_bytes())
+        folder = _writable(cache_dir or jit_cache_dir()) or Path(tmp)
+        libraries = [folder / f"{f.name()}_{key.hexdigest()[:24]}.so" for f in functions]
+        with _locked(folder / f"{key.hexdigest()[:24]}.lock"):
+            missing = [(src, lib) for src, lib in zip(sources, libraries) if not lib.is_file()]
+            if not _compile(cc, flags, missing):
+                return None
+        if folder != Path(tmp):
+            _prune(folder, keep=JIT_CACHE_FILES)
+        return [ca.external(f.name(), str(lib)) for f, lib in zip(functions, libraries)]
+
+
+def _generate(f: ca.Function, folder: Path) -> Path:
+    source = folder / f"{f.name()}.c"
+    gen = ca.CodeGenerator(source.name, {"with_header": False})
+    gen.add(f)
+    gen.generate(str(folder) + "/")
+    return source
+
+
+def _compile(cc: str, flags: tuple[str, ...], jobs: list[tuple[Path, Path]]) -> bool:
+    """Compile each (source, library) at once, each library written under a temporary name and
+    renamed, so no process ever loads a half-written one; False if cc failed."""
+    running = []
+    for source, library in jobs:
+        partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
+        running.append((partial, library, subprocess.Popen(
+            [cc, "-fPIC", "-shared", *flags, str(source), "-o", str(partial), "-lm"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
+    ok = True
+    for partial, library, job in running:
+        if job.wait() == 0:
+            os.replace(partial, library)
+        else:
+            ok = False
+            partial.unlink(missing_ok=True)
+    return ok
+
+
+def _writable(folder: Path) -> Path | None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return folder if os.access(folder, os.W_OK) else None
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """An exclusive lock on ``path`` for the block (fcntl; no lock where there is no fcntl)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _prune(folder: Path, keep: int) -> None:
+    """Remove all but the newest ``keep`` libraries (and their locks). A library another process
+    has loaded stays mapped in it."""
+    libraries = sorted(folder.glob("*.so"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in libraries[keep:]:
+        old.unlink(missing_ok=True)
+        old.with_name(f"{old.stem.rsplit('_', 1)[-1]}.lock").unlink(missing_ok=True)

@@ -13,6 +13,7 @@ x = (p, p_dot, p_ddot), p = (s, q4, q5, q6) (eqs. 12-16, 21).
 from __future__ import annotations
 
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -62,9 +63,20 @@ def _rotation_about(axis: np.ndarray, angle):
 
 
 def _inertia_matrix(p):
-    """Rotational inertia about the joint origin from [Ixx, Ixy, Iyy, Ixz, Iyz, Izz]."""
+    """Rotational inertia about the joint origin from [Ixx, Ixy, Iyy, Ixz, Iyz, Izz] (numbers or SX)."""
+    if isinstance(p, ca.SX):
+        xx, xy, yy, xz, yz, zz = (p[k] for k in range(6))
+        return ca.vertcat(ca.horzcat(xx, xy, xz), ca.horzcat(xy, yy, yz), ca.horzcat(xz, yz, zz))
     xx, xy, yy, xz, yz, zz = (float(v) for v in p)
     return ca.DM([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+
+
+class Load(NamedTuple):
+    """The part of the robot a parametric OCP leaves open (SX or numbers): the cup points in E
+    (3, n_cups), m, and the last body's standard parameters (10,) with the tray and its payload."""
+
+    cup_points_m: object
+    last_body: object
 
 
 class SymbolicRobot:
@@ -102,8 +114,28 @@ class SymbolicRobot:
         frame = self.model.model.frames[frame_id]
         return int(frame.parentJoint), ca.DM(frame.placement.rotation), ca.DM(frame.placement.translation)
 
-    def body_parameters(self, i: int):
-        """Mass, first moment m c (3,) and inertia about the joint origin (3, 3) of body i (0-based)."""
+    def load(self) -> Load:
+        """This robot's own ``Load``: its cup points in E and its last body's parameters (numbers)."""
+        tray = self.model.model.frames[self.model.tray_frame].placement
+        points = [(tray.inverse() * self.model.model.frames[f].placement).translation for f in self.model.cup_frames]
+        last = N_JOINTS - 1
+        return Load(np.array(points, float).reshape(-1, 3).T,
+                    self.parameters[N_LINK_PARAMS * last:N_LINK_PARAMS * (last + 1)].copy())
+
+    def _cup_frames(self, load: Load | None):
+        """The cup frames (joint, R, p), at ``load``'s points in E if given."""
+        if load is None:
+            return self.cup_frames
+        j, R, p = self.tray_frame
+        points = load.cup_points_m
+        return [(j, R, p + R @ points[:, i]) for i in range(points.shape[1])]
+
+    def body_parameters(self, i: int, load: Load | None = None):
+        """Mass, first moment m c (3,) and inertia about the joint origin (3, 3) of body i (0-based);
+        the last body's from ``load`` if given."""
+        if load is not None and i == N_JOINTS - 1:
+            p = load.last_body
+            return p[0], p[1:4], _inertia_matrix(p[4:10])
         p = self.parameters[N_LINK_PARAMS * i:N_LINK_PARAMS * (i + 1)]
         return float(p[0]), ca.DM(p[1:4]), _inertia_matrix(p[4:])
 
@@ -167,11 +199,11 @@ class SymbolicRobot:
         bodies = self.forward(q, qd, qdd)
         return self._backward(bodies, q, qd, qdd)
 
-    def _backward(self, bodies, q, qd, qdd):
+    def _backward(self, bodies, q, qd, qdd, load: Load | None = None):
         nb = len(bodies)
         forces = []
         for i, b in enumerate(bodies):
-            m, mc, I_O = self.body_parameters(i)
+            m, mc, I_O = self.body_parameters(i, load)
             g_loc = -(b["R"].T @ self.gravity)  # base acceleration -g, seen in the joint frame
             a = b["a"] + g_loc
             f_lin, f_ang = _inertia_times(m, mc, I_O, a, b["dw"])
@@ -201,11 +233,12 @@ class SymbolicRobot:
         """Motor torques (6,) N m: RNEA plus friction (eq. 11)."""
         return self.rigid_body_torque(q, qd, qdd) + self.friction_torque(qd, smooth_rad_s)
 
-    def dynamics_and_cups(self, q, qd, qdd, smooth_rad_s: float | None = None):
-        """Motor torques (6,) and cup specific forces (3, n_cups) from one forward pass."""
+    def dynamics_and_cups(self, q, qd, qdd, smooth_rad_s: float | None = None, load: Load | None = None):
+        """Motor torques (6,) and cup specific forces (3, n_cups) from one forward pass; with a
+        ``load`` (e.g. SX symbols), its cup points and last body replace the model's."""
         bodies = self.forward(q, qd, qdd)
-        tau = self._backward(bodies, q, qd, qdd) + self.friction_torque(qd, smooth_rad_s)
-        cups = ca.horzcat(*[self.frame_specific_force(bodies, f) for f in self.cup_frames])
+        tau = self._backward(bodies, q, qd, qdd, load) + self.friction_torque(qd, smooth_rad_s)
+        cups = ca.horzcat(*[self.frame_specific_force(bodies, f) for f in self._cup_frames(load)])
         tray = self.frame_pose(bodies, self.tray_frame)[0]
         return tau, cups, tray
 

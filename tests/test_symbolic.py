@@ -133,19 +133,78 @@ def test_hand_assembled_derivatives_equal_casadi_ad(small_ocp, rng):
     X[1:4] = small_ocp.wrist_start[:, None] + 0.1 * rng.normal(size=(3, 5))
     X[4:] = rng.normal(size=(8, 5))
     wv = nlp.pack(T, X, rng.normal(size=(4, 4)) * 50)
-    pv, lv = np.full(4, 0.3), rng.normal(size=nlp.n_g)
+    pv, lv = small_ocp.parameters(np.full(4, 0.3)), rng.normal(size=nlp.n_g)
     J = np.array(ca.densify(nlp.derivatives["jac_g"](wv, pv)[1]))
     np.testing.assert_allclose(J, np.array(ca.densify(auto_jac(wv, pv))), atol=1e-9)
     H = np.array(ca.densify(nlp.derivatives["hess_lag"](wv, pv, 0.7, lv)))
     np.testing.assert_allclose(H, np.array(ca.densify(auto_hess(wv, pv, 0.7, lv))), atol=1e-8)
 
 
-def test_compiled_node_functions_equal_virtual_machine(small_ocp, rng):
+def test_compiled_node_functions_equal_virtual_machine(small_ocp, rng, tmp_path):
     nlp = small_ocp.nlp
-    compiled = compile_functions([nlp.g_node, nlp.jac_node])
+    compiled = compile_functions([nlp.g_node, nlp.jac_node], cache_dir=tmp_path)
     if compiled is None:
         pytest.skip("no C compiler")
     xs = np.r_[0.4, small_ocp.wrist_start, rng.normal(size=4) * 0.2, rng.normal(size=4) * 0.1]
-    mu = np.full(4, 0.3)
+    p = small_ocp.parameters(np.full(4, 0.3))
     for vm, cc in zip([nlp.g_node, nlp.jac_node], compiled):
-        np.testing.assert_allclose(np.array(ca.densify(cc(xs, mu))), np.array(ca.densify(vm(xs, mu))), atol=1e-12)
+        np.testing.assert_allclose(np.array(ca.densify(cc(xs, p))), np.array(ca.densify(vm(xs, p))), atol=1e-12)
+
+
+def test_compiled_code_is_kept_and_loaded_again(small_ocp, rng, tmp_path, monkeypatch):
+    """The second compile of the same functions loads the kept libraries (no cc runs); other code
+    (another robot constant) gets libraries of its own."""
+    import subprocess
+
+    nlp = small_ocp.nlp
+    if compile_functions([nlp.g_node], cache_dir=tmp_path) is None:
+        pytest.skip("no C compiler")
+    kept = sorted(p.name for p in tmp_path.glob("*.so"))
+    assert len(kept) == 1 and not list(tmp_path.glob(".*.tmp"))  # no partial library is left behind
+
+    def no_cc(*args, **kwargs):
+        raise AssertionError(f"cc ran again: {args[0]}")
+
+    with monkeypatch.context() as m:
+        m.setattr(subprocess, "Popen", no_cc)
+        again = compile_functions([nlp.g_node], cache_dir=tmp_path)
+    xs = np.r_[0.4, small_ocp.wrist_start, rng.normal(size=8) * 0.1]
+    p = small_ocp.parameters(np.full(4, 0.3))
+    np.testing.assert_allclose(np.array(again[0](xs, p)), np.array(nlp.g_node(xs, p)), atol=1e-12)
+    x = ca.SX.sym("x")
+    other = [ca.Function("g_node", [x], [2.5 * x])]
+    assert compile_functions(other, cache_dir=tmp_path) is not None
+    assert len(list(tmp_path.glob("g_node_*.so"))) == 2
+
+
+def test_one_transcription_serves_every_cup_layout_and_payload(scenario, rng):
+    """Cup points, payload and mu are parameters: an OCP for shifted, heavier cups reuses the
+    nominal one's transcription, and its rows are the torques and cones of those cups' robot."""
+    from planners.ocp import G_CONE_SCALE
+    from planners.ocp_nlp import TranscriptionCache
+    from waiter_env.control import with_cup_payload
+
+    pos = np.asarray(scenario.cups.positions_m, float).copy()
+    pos[:, :2] += rng.uniform(-0.01, 0.01, (len(pos), 2))
+    other = scenario.replace(cups__positions_m=pos, cups__mass_kg=1.4 * scenario.cups.mass_kg, cups__mu=0.3)
+    options = OcpOptions(n_intervals=4, progress=False, compile=False)
+    cache = TranscriptionCache()
+    models = [with_cup_payload(s.robot_model(), s.cups) for s in (scenario, other)]
+    ocps = [WaiterOcp(s, m, options, cache) for s, m in zip((scenario, other), models)]
+    assert cache.built == 1 and ocps[0].nlp is ocps[1].nlp
+    ocp, cone = ocps[1], np.full(4, 0.3)
+    xs = np.r_[0.4, ocp.wrist_start, rng.normal(size=4) * 0.2, rng.normal(size=4) * 0.1]
+    g = np.array(ocp.nlp.g_node(xs, ocp.parameters(cone))).ravel()
+    q, qd, qdd = ocp.motion_function(ocp.nlp.full_state(xs))
+    qs = [ca.SX.sym(n, 6) for n in ("q", "qd", "qdd")]
+    robot = SymbolicRobot(models[1])  # the robot of the shifted, heavier cups, its constants folded in
+    dyn = ca.Function("dyn", qs, list(robot.dynamics_and_cups(*qs, options.coulomb_smoothing_rad_s)[:2]))
+    tau, cups = (np.array(v) for v in dyn(q, qd, qdd))
+    tau = tau.ravel()
+    np.testing.assert_allclose(g[ocp.node_rows["torque"]], tau / (ocp.margin * scenario.limits.tau_max_nm),
+                               atol=1e-12)
+    eps = options.cone_smoothing_m_s2
+    cones = (np.sqrt(cups[0] ** 2 + cups[1] ** 2 + eps**2) - cone * cups[2]) / G_CONE_SCALE
+    np.testing.assert_allclose(g[ocp.node_rows["non_slip"]], cones, atol=1e-12)
+    nominal = np.array(ocps[0].nlp.g_node(xs, ocps[0].parameters(cone))).ravel()
+    assert np.abs(g - nominal)[ocp.node_rows["torque"]].max() > 1e-3  # the heavier cups load the arm
