@@ -8,8 +8,11 @@ worker, so the learner's update (10 epochs over the batch) is small against the 
 The residual env plans each training world with TOPP-RA (about a second); the measured run
 keeps one world (``paper_probability = 1``) so the figure is env stepping and learning alone.
 
-Prints one JSON object as its last line: steps_per_s_1, steps_per_s_2, ratio = the second over
-the first (target >= 1.7 on two otherwise idle cores), rollout_steps_per_s_1/_2 (the workers
+The two are measured in interleaved pairs (1 worker, then 2 workers, --repeats times), because
+the machine's speed drifts by more than the difference sought: each pair's ratio compares runs a
+minute apart. Prints one JSON object as its last line: steps_per_s_1, steps_per_s_2 (medians),
+ratio = the median of the pairs' ratios, the second over the first (target >= 1.7 on two
+otherwise idle cores), ratios (each pair's), rollout_steps_per_s_1/_2 (the workers
 alone under seeded random actions: the Amdahl picture), update_fraction_1 (the share of the
 1-worker time not spent stepping envs), the cores seen and the 1-minute load average before
 and after (other processes on the machine lower the ratio: quote it with the load).
@@ -56,20 +59,24 @@ def rollout_throughput(n_envs: int, steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=8192, help="env steps per measured run (default 8192)")
+    parser.add_argument("--steps", type=int, default=16384, help="env steps per measured run (default 16384)")
+    parser.add_argument("--repeats", type=int, default=3, help="(1 worker, 2 workers) pairs, interleaved (default 3)")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
     train(dataclasses.replace(config(1, N_STEPS), progress=False))
     # 1 worker collects whole rollouts of N_STEPS, 2 workers of 2 N_STEPS: the same steps for both
     steps = max(2 * N_STEPS, args.steps // (2 * N_STEPS) * 2 * N_STEPS)
-    one = throughput(1, steps)
-    two = throughput(2, steps)
+    pairs = [(throughput(1, steps), throughput(2, steps)) for _ in range(max(args.repeats, 1))]
+    one, two = (float(np.median([p[k] for p in pairs])) for k in (0, 1))
+    ratios = [b / a for a, b in pairs]
     env_one, env_two = rollout_throughput(1, 1024), rollout_throughput(2, 1024)
-    print(json.dumps({"steps_per_s_1": round(one, 1), "steps_per_s_2": round(two, 1), "ratio": round(two / one, 3),
+    print(json.dumps({"steps_per_s_1": round(one, 1), "steps_per_s_2": round(two, 1),
+                      "ratio": round(float(np.median(ratios)), 3), "ratios": [round(r, 3) for r in ratios],
                       "rollout_steps_per_s_1": round(env_one, 1), "rollout_steps_per_s_2": round(env_two, 1),
                       "rollout_ratio": round(env_two / env_one, 3), "update_fraction_1": round(1.0 - one / env_one, 3),
                       "cpu_count": os.cpu_count(), "load_average_1min_before": round(load_before, 2),
-                      "load_average_1min_after": round(os.getloadavg()[0], 2), "steps": steps}))
+                      "load_average_1min_after": round(os.getloadavg()[0], 2), "steps": steps,
+                      "repeats": len(pairs)}))
 
 
 if __name__ == "__main__":

@@ -558,6 +558,7 @@ def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -
         k = min(20, len(returns))
         smooth = np.convolve(returns, np.ones(k) / k, mode="valid")
         ax.plot(steps[k - 1:], smooth, "-", lw=2, label=f"mean of {k}")
+        _clip_outliers(ax, returns)
         ax.legend()
     ax.set_xlabel("environment steps")
     ax.set_ylabel("return")
@@ -565,6 +566,19 @@ def plot_curve(steps: np.ndarray, returns: np.ndarray, path: Path, title: str) -
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     save_png(fig, path)
+
+
+def _clip_outliers(ax, returns: np.ndarray, percent: float = 2.0) -> None:
+    """Show the returns above their ``percent``-th percentile, so that a few catastrophic episodes do
+    not flatten the learning curve; say how many fell below."""
+    low, high = np.percentile(returns, percent), returns.max()
+    below = int(np.sum(returns < low))
+    if below == 0 or high <= low:
+        return
+    pad = 0.05 * (high - low)
+    ax.set_ylim(low - pad, high + pad)
+    ax.text(0.01, 0.97, f"{below} episode(s) below {low:.0f} not shown", transform=ax.transAxes, fontsize=8,
+            color="0.35", va="top")
 
 
 # --- trained policies ----------------------------------------------------------------------
