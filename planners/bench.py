@@ -47,10 +47,10 @@ import io
 import json
 import sys
 import tempfile
-from functools import partial
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -59,10 +59,10 @@ from tqdm import tqdm
 
 from waiter_env.atomic import atomic_path, write_json
 from waiter_env.checks import failures, friction_overrun, outcome_checks
-from waiter_env.figures import new_figure, save_png
 from waiter_env.control import with_cup_payload
 from waiter_env.env.waiter import EnvConfig, WaiterEnv
 from waiter_env.errors import WaiterError
+from waiter_env.figures import new_figure, save_png
 from waiter_env.robot.model import stick_ratios
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory
