@@ -136,6 +136,22 @@ def test_an_episode_depends_on_its_method_draw_and_seed_alone(scenario):
     assert strip(run_episode_spec(config, scenario, v1, "naive")) == strip(first)
 
 
+def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenario, tmp_path, monkeypatch):
+    """The draws move the cups and change mu, which are parameters of the compiled OCP: two draws,
+    two different plans, one transcription, one compile."""
+    import planners.ocp_nlp as ocp_nlp
+
+    monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))  # an empty cache: this process compiles
+    compiles = []
+    real = ocp_nlp._compile
+    monkeypatch.setattr(ocp_nlp, "_compile", lambda cc, flags, jobs: compiles.append(len(jobs)) or real(cc, flags, jobs))
+    config = BenchConfig(episodes=2, families=("randomized",), methods=("planner",), seed=5, progress=False)
+    methods = bench.Methods(config, scenario)
+    plans = [methods._plan(variant_scenarios(scenario, v)[0]) for v in draw_variants(config, scenario)]
+    assert plans[0].t_e != plans[1].t_e and methods.transcriptions.built == 1
+    assert compiles == [3]  # constraints, Jacobian and Hessian, compiled together once
+
+
 def test_one_math_thread_pins_and_restores_the_blas_threads():
     import casadi  # noqa: F401 (their OpenBLAS builds loaded before counting)
     import scipy.linalg  # noqa: F401
