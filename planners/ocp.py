@@ -10,7 +10,10 @@ the start pose is fixed (the path start with a level tray, yaw in the arm's plan
 s = 1 and the tray normal is vertical, its yaw left free.
 
 The node constraints are one CasADi SX function mapped over the nodes, so IPOPT's derivatives
-are generated once per node type, not per node. Between nodes the constraints are checked on the
+are generated once per node type, not per node. Each cup's cone coefficient, the cup points in E
+and the last body's parameters (the tray with its payload) are parameters of that function, not
+constants, so the draws of a randomized family share one compiled OCP (docs/design.md, "The
+compiled OCP"). Between nodes the constraints are checked on the
 dense 400 us grid afterwards; a family that overshoots there is tightened at the nodes by its
 overshoot and the problem re-solved warm (``OcpOptions.refinements``).
 
