@@ -144,7 +144,12 @@ def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenari
     monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))  # an empty cache: this process compiles
     compiles = []
     real = ocp_nlp._compile
-    monkeypatch.setattr(ocp_nlp, "_compile", lambda cc, flags, jobs: compiles.append(len(jobs)) or real(cc, flags, jobs))
+
+    def counted(cc, flags, jobs):
+        compiles.append(len(jobs))
+        return real(cc, flags, jobs)
+
+    monkeypatch.setattr(ocp_nlp, "_compile", counted)
     config = BenchConfig(episodes=2, families=("randomized",), methods=("planner",), seed=5, progress=False)
     methods = bench.Methods(config, scenario)
     plans = [methods._plan(variant_scenarios(scenario, v)[0]) for v in draw_variants(config, scenario)]
