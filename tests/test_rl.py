@@ -305,17 +305,21 @@ def test_shipped_scratch_policy_loads_and_acts_deterministically():
 
 
 # --- learning and throughput (slow) ---------------------------------------------------------
-@pytest.mark.slow
-def test_a_short_residual_run_improves_the_return_over_the_untrained_policy(tmp_path):
-    cfg = TrainConfig(total_steps=16_384, n_envs=2, n_steps=1024, seed=0, checkpoint_every=0, progress=False)
+def _evaluated_before_and_after_training(cfg: TrainConfig, episodes: int, out):
+    """``evaluate`` of the untrained policy of ``cfg`` and of the policy ``train`` makes, same seeds."""
     venv = vector_env(cfg, n_envs=1)
     try:
         untrained = build_model(cfg, venv)
     finally:
         venv.close()
-    before = evaluate(untrained, cfg, 4, seed=100)
-    result = train(cfg, tmp_path)
-    after = evaluate(result.model, cfg, 4, seed=100)
+    before = evaluate(untrained, cfg, episodes, seed=100)
+    return before, evaluate(train(cfg, out).model, cfg, episodes, seed=100)
+
+
+@pytest.mark.slow
+def test_a_short_residual_run_improves_the_return_over_the_untrained_policy(tmp_path):
+    cfg = TrainConfig(total_steps=16_384, n_envs=2, n_steps=1024, seed=0, checkpoint_every=0, progress=False)
+    before, after = _evaluated_before_and_after_training(cfg, 4, tmp_path)
     # the untrained policy is already its reference (every episode a success): the gain is small
     assert np.mean(after["return"]) > np.mean(before["return"]) + 0.25, (before, after)
     assert sum(after["success"]) >= sum(before["success"])
@@ -325,21 +329,14 @@ def test_a_short_residual_run_improves_the_return_over_the_untrained_policy(tmp_
 def test_20k_steps_of_scratch_ppo_improve_the_mean_return_over_the_untrained_policy(tmp_path):
     cfg = TrainConfig(method="scratch", total_steps=20_000, n_envs=2, n_steps=512, log_std_init=-2.0, seed=0,
                       checkpoint_every=0, progress=False)
-    venv = vector_env(cfg, n_envs=1)
-    try:
-        untrained = build_model(cfg, venv)
-    finally:
-        venv.close()
-    before = evaluate(untrained, cfg, 3, seed=100)
-    result = train(cfg, tmp_path)
-    after = evaluate(result.model, cfg, 3, seed=100)
+    before, after = _evaluated_before_and_after_training(cfg, 3, tmp_path)
     assert np.mean(after["return"]) > np.mean(before["return"]) + 5.0, (before, after)
 
 
 @pytest.mark.slow
 def test_throughput_benchmark_reports_steps_per_s_for_one_and_two_workers():
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "train.py"), "--steps", "2048"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=1200)
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "train.py"), "--steps", "2048", "--repeats", "1"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stderr[-2000:]
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     assert figures["steps_per_s_1"] > 0 and figures["steps_per_s_2"] > 0
