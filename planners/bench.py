@@ -410,9 +410,18 @@ class Methods:
         return policy, policy.reset_options()
 
     def _plan(self, known: Scenario) -> Trajectory:
-        from .ocp import OcpOptions, plan
-        return plan(known, known.robot_model(), OcpOptions(progress=False, level_check=False),
-                    transcriptions=self.transcriptions)
+        from .ocp import plan
+        return plan(known, known.robot_model(), self._plan_options(), transcriptions=self.transcriptions)
+
+    def compile_planner(self, known: Scenario) -> None:
+        """The planner's OCP for ``known`` built and compiled, not solved (``ocp.compile_ocp``)."""
+        from .ocp import compile_ocp
+        compile_ocp(known, known.robot_model(), self._plan_options(), self.transcriptions)
+
+    @staticmethod
+    def _plan_options():
+        from .ocp import OcpOptions
+        return OcpOptions(progress=False, level_check=False)
 
     @staticmethod
     def _toppra(known: Scenario) -> Trajectory:
@@ -574,8 +583,23 @@ def run_bench(config: BenchConfig, out: str | Path, cluster=None) -> BenchReport
         methods = worker_methods(config, nominal)
         return report(episodes, {"executor": "serial", "retries": 0, "motions_built": dict(methods.built),
                                  "ocps_built": methods.transcriptions.built})
+    prepare = [records]
+    if cluster.address is None:  # local workers share this machine's compile cache: fill it while Ray starts
+        prepare.append(partial(compile_for_workers, config, nominal, variants))
     # the cluster gets this module: planners.cluster does not import planners.bench, nor it cluster
-    return cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs, prepare=records, finish=report)
+    return cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs, prepare=prepare, finish=report)
+
+
+def compile_for_workers(config: BenchConfig, nominal: Scenario, variants: list) -> None:
+    """The planner's OCP compiled into this machine's compile cache (``ocp_nlp.jit_cache_dir``), so
+    that workers on this machine load it instead of compiling it. One OCP serves every draw (its
+    cups, payload and mu are parameters). A draw the planner cannot plan is left to its episode."""
+    if "planner" not in config.methods or not variants:
+        return
+    try:
+        Methods(config, nominal).compile_planner(variant_scenarios(nominal, variants[0])[0])
+    except WaiterError:
+        return
 
 
 def write_controller_records(nominal: Scenario, variants: list, folder: Path) -> None:

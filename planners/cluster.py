@@ -90,7 +90,7 @@ class ClusterConfig:
         if self.object_store_mb < 80:  # Ray refuses less than 75 MiB
             raise ClusterError(f"object_store_mb must be >= 80, got {self.object_store_mb}")
 
-    def run_bench_episodes(self, bench, config, nominal, specs: list, prepare=None, finish=None):
+    def run_bench_episodes(self, bench, config, nominal, specs: list, prepare=(), finish=None):
         """``run_bench_episodes`` on this cluster (what ``planners.bench.run_bench`` calls)."""
         return run_bench_episodes(bench, config, nominal, specs, self, prepare, finish)
 
@@ -195,18 +195,19 @@ def _episode_name(variant, method: str) -> str:
     return f"{method} on {variant.family} draw {variant.index}"
 
 
-def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig, prepare=None, finish=None):
+def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig, prepare=(), finish=None):
     """The bench's episodes ``specs`` [(Variant, method)] as Ray tasks (``bench``: the module
     ``planners.bench``), in the order of ``specs``, and what happened: retries, workers, their
     peak memory; ``finish(episodes, executor)`` of them if given, else the pair.
 
     Ray's start and its shutdown are mostly waiting, so the driver's own work runs meanwhile, in
-    a thread: ``prepare()`` while Ray starts, ``finish`` while it shuts down."""
-    with ThreadPoolExecutor(1, thread_name_prefix="waiter-driver") as driver:
-        prepared = driver.submit(prepare) if prepare is not None else None
+    threads: each of the callables ``prepare`` while Ray starts, ``finish`` while it shuts down."""
+    prepare = list(prepare or ())
+    with ThreadPoolExecutor(max(len(prepare), 1), thread_name_prefix="waiter-driver") as driver:
+        prepared = [driver.submit(f) for f in prepare]
         with ray_session(cluster, "waiter bench --ray") as ray:
-            if prepared is not None:
-                prepared.result()
+            for job in prepared:
+                job.result()
             episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster)
             cpus = ray.cluster_resources().get("CPU", 0.0)
             executor = _executor(cluster, cpus, infos, retried, wall)

@@ -462,9 +462,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     ``transcriptions``: a cache that keeps the compiled OCP for the next plan (``WaiterOcp``).
     """
     options = options or OcpOptions()
-    model = model or scenario.robot_model()
-    if options.cup_payload:
-        model = with_cup_payload(model, scenario.cups)  # eq. (29) with the arm's load
+    model = planning_model(scenario, model, options)
     t_start = time.perf_counter()
     deadline = None if options.max_wall_s is None else t_start + options.max_wall_s
     try:
@@ -491,6 +489,22 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
         return traj.bind(scenario)
     except UnreachableError as exc:
         raise PlanningError(f"unreachable path: {exc}") from None
+
+
+def planning_model(scenario: Scenario, model: RobotModel | None, options: OcpOptions) -> RobotModel:
+    """The model ``plan`` plans on: ``model`` (default the scenario's), carrying the cups if asked."""
+    model = model or scenario.robot_model()
+    if options.cup_payload:
+        model = with_cup_payload(model, scenario.cups)  # eq. (29) with the arm's load
+    return model
+
+
+def compile_ocp(scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
+                transcriptions: TranscriptionCache | None = None) -> WaiterOcp:
+    """The OCP ``plan`` would solve, built and compiled but not solved: its compiled C lands in the
+    compile cache (``ocp_nlp.jit_cache_dir``), where the next process that plans it finds it."""
+    options = options or OcpOptions()
+    return WaiterOcp(scenario, planning_model(scenario, model, options), options, transcriptions)
 
 
 def level_check(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,

@@ -157,6 +157,29 @@ def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenari
     assert compiles == [3]  # constraints, Jacobian and Hessian, compiled together once
 
 
+def test_the_driver_compiles_what_every_local_worker_needs(scenario, tmp_path, monkeypatch):
+    """While Ray starts, the driver compiles the planner's OCP into the shared cache; a worker
+    planning any other draw of the family then loads those libraries and compiles nothing."""
+    import planners.ocp_nlp as ocp_nlp
+
+    monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))
+    compiles = []
+    real = ocp_nlp._compile
+
+    def counted(cc, flags, jobs):
+        compiles.append(len(jobs))
+        return real(cc, flags, jobs)
+
+    monkeypatch.setattr(ocp_nlp, "_compile", counted)
+    config = BenchConfig(episodes=3, families=("randomized",), methods=("planner",), seed=7, progress=False)
+    variants = draw_variants(config, scenario)
+    bench.compile_for_workers(config, scenario, variants)
+    assert compiles == [3] and len(list(tmp_path.glob("*.so"))) == 3
+    worker = bench.Methods(config, scenario)  # another process's, as far as the cache can tell
+    worker.compile_planner(variant_scenarios(scenario, variants[-1])[0])
+    assert compiles == [3, 0] and worker.transcriptions.built == 1
+
+
 def test_one_math_thread_pins_and_restores_the_blas_threads():
     import casadi  # noqa: F401 (their OpenBLAS builds loaded before counting)
     import scipy.linalg  # noqa: F401
