@@ -3,8 +3,10 @@
 Each run trains a fresh, seeded PPO for --steps environment steps (rollouts and updates
 included) after a short warm-up run that starts the forkserver workers. What makes 2 workers
 scale (issue 14, item 7): one env per worker process, one torch thread in the learner and
-OMP/BLAS at one thread in the workers (``planners.rl``), and a rollout of n_steps = 1024 per
-worker, so the learner's update (10 epochs over the batch) is small against the collection.
+OMP/BLAS at one thread in the workers (``planners.rl``), a rollout of n_steps = 1024 per
+worker, so the learner's update (10 epochs over the batch) is small against the collection, and
+each worker pinned to a core of its own (``TrainConfig.pin_workers``; --no-pin leaves them to the
+scheduler, which moves them between the two cores whenever the learner, a third process, wakes).
 The residual env plans each training world with TOPP-RA (about a second); the measured run
 keeps one world (``paper_probability = 1``) so the figure is env stepping and learning alone.
 
@@ -33,19 +35,19 @@ from planners.rl_residual import ResidualConfig
 N_STEPS = 1024  # rollout length per worker
 
 
-def config(n_envs: int, steps: int) -> TrainConfig:
+def config(n_envs: int, steps: int, pin: bool = True) -> TrainConfig:
     return TrainConfig(total_steps=steps, n_envs=n_envs, n_steps=N_STEPS, batch_size=256, seed=0,
                        checkpoint_every=0, eval_every=0, eval_episodes=1, progress=True,
-                       residual=ResidualConfig(paper_probability=1.0))
+                       residual=ResidualConfig(paper_probability=1.0), pin_workers=pin)
 
 
-def throughput(n_envs: int, steps: int) -> float:
-    return train(config(n_envs, steps)).steps_per_s
+def throughput(n_envs: int, steps: int, pin: bool) -> float:
+    return train(config(n_envs, steps, pin)).steps_per_s
 
 
-def rollout_throughput(n_envs: int, steps: int) -> float:
+def rollout_throughput(n_envs: int, steps: int, pin: bool) -> float:
     """Env steps/s of n_envs SubprocVecEnv workers under seeded random actions."""
-    venv = vector_env(config(n_envs, steps))
+    venv = vector_env(config(n_envs, steps, pin))
     try:
         venv.reset()
         rng = np.random.default_rng(0)
@@ -61,22 +63,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=16384, help="env steps per measured run (default 16384)")
     parser.add_argument("--repeats", type=int, default=3, help="(1 worker, 2 workers) pairs, interleaved (default 3)")
+    parser.add_argument("--no-pin", action="store_true", help="workers unpinned (TrainConfig default)")
     args = parser.parse_args()
+    pin = not args.no_pin
     load_before = os.getloadavg()[0]
-    train(dataclasses.replace(config(1, N_STEPS), progress=False))
+    train(dataclasses.replace(config(1, N_STEPS, pin), progress=False))
     # 1 worker collects whole rollouts of N_STEPS, 2 workers of 2 N_STEPS: the same steps for both
     steps = max(2 * N_STEPS, args.steps // (2 * N_STEPS) * 2 * N_STEPS)
-    pairs = [(throughput(1, steps), throughput(2, steps)) for _ in range(max(args.repeats, 1))]
+    pairs = [(throughput(1, steps, pin), throughput(2, steps, pin)) for _ in range(max(args.repeats, 1))]
     one, two = (float(np.median([p[k] for p in pairs])) for k in (0, 1))
     ratios = [b / a for a, b in pairs]
-    env_one, env_two = rollout_throughput(1, 1024), rollout_throughput(2, 1024)
+    env_one, env_two = rollout_throughput(1, 1024, pin), rollout_throughput(2, 1024, pin)
     print(json.dumps({"steps_per_s_1": round(one, 1), "steps_per_s_2": round(two, 1),
                       "ratio": round(float(np.median(ratios)), 3), "ratios": [round(r, 3) for r in ratios],
                       "rollout_steps_per_s_1": round(env_one, 1), "rollout_steps_per_s_2": round(env_two, 1),
                       "rollout_ratio": round(env_two / env_one, 3), "update_fraction_1": round(1.0 - one / env_one, 3),
                       "cpu_count": os.cpu_count(), "load_average_1min_before": round(load_before, 2),
                       "load_average_1min_after": round(os.getloadavg()[0], 2), "steps": steps,
-                      "repeats": len(pairs)}))
+                      "repeats": len(pairs), "pin_workers": pin}))
 
 
 if __name__ == "__main__":

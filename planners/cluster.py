@@ -554,6 +554,8 @@ def cmd_train_many(args, train_config) -> int:
     else:
         cluster = cluster_from_args(args)
     if cluster is not None:
+        if args.pin_workers:
+            raise ClusterError("--pin-workers cannot be used on Ray: its trainings share the machine's CPUs")
         require_ray("waiter train --grid" if args.grid is not None else "waiter train --ray",
                     tune=args.grid is not None)
     summary = train_seeds(configs, seeds, args.out, cluster, tune=args.grid is not None)

@@ -101,6 +101,10 @@ class TrainConfig:
         tensorboard: a folder for SB3's TensorBoard log (None: none; needs tensorboard).
         progress: show a tqdm bar.
         torch_threads: torch threads in the learner process (1 leaves the cores to the workers).
+        pin_workers: pin worker i to CPU i (of those this process may use, round robin; Linux). For
+            a machine the training has to itself: the workers stop migrating between cores, which
+            the learner, a third process, otherwise makes them do. Not under Ray, whose trainings
+            share a machine's CPUs.
     """
 
     method: str = "residual"
@@ -127,6 +131,7 @@ class TrainConfig:
     tensorboard: str | None = None
     progress: bool = True
     torch_threads: int = 1
+    pin_workers: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -152,6 +157,8 @@ class TrainConfig:
                 raise TrainingError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.ent_coef >= 0:
             raise TrainingError(f"ent_coef must be >= 0, got {self.ent_coef}")
+        if self.pin_workers and not hasattr(os, "sched_setaffinity"):
+            raise TrainingError("pin_workers needs Linux (os.sched_setaffinity), not available here")
 
     def check(self) -> None:
         """Validate again (construction already does; kept for callers that build configs by replace)."""
@@ -330,10 +337,20 @@ def vector_env(config: TrainConfig, n_envs: int | None = None, seed: int | None 
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     _single_threaded_children()
-    return make_vec_env(config.env_id, n_envs=n_envs or config.n_envs, seed=config.seed if seed is None else seed,
+    venv = make_vec_env(config.env_id, n_envs=n_envs or config.n_envs, seed=config.seed if seed is None else seed,
                         env_kwargs=env_kwargs(config), vec_env_cls=SubprocVecEnv,
                         vec_env_kwargs={"start_method": "forkserver"},
                         wrapper_class=scratch_wrapper if config.method == "scratch" else None)
+    if config.pin_workers:
+        pin_processes([p.pid for p in venv.processes])
+    return venv
+
+
+def pin_processes(pids: list[int]) -> None:
+    """Process i on CPU i of those this process may use (round robin over them)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    for i, pid in enumerate(pids):
+        os.sched_setaffinity(pid, {cpus[i % len(cpus)]})
 
 
 def eval_env(config: TrainConfig, seed: int):

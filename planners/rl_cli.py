@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-episodes", type=int, default=6, help="episodes per evaluation (default 6)")
     p.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
                    help="SB3's TensorBoard log into DIR (needs tensorboard installed)")
+    p.add_argument("--pin-workers", action="store_true",
+                   help="pin worker i to CPU i (Linux), for a machine the training has to itself; not with --ray")
     p.add_argument("--out", type=Path, default=Path("logs/train"), help="output folder (default logs/train)")
     p.add_argument("--seeds", default=None, metavar="LIST",
                    help="train once per seed, e.g. 0,1,2: seed_N/ per run and train_summary.json/.md (mean ± std)")
@@ -85,7 +87,8 @@ def train_config(args):
              "seed": args.seed, "failure_penalty": args.failure_penalty}
     common = {"scenario": str(args.scenario), "checkpoint_every": args.checkpoint_every,
               "eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
-              "tensorboard": None if args.tensorboard is None else str(args.tensorboard)}
+              "tensorboard": None if args.tensorboard is None else str(args.tensorboard),
+              "pin_workers": args.pin_workers}
     if args.hyperparams is not None:
         config = config_from_hyperparams(args.hyperparams, **{k: v for k, v in flags.items() if k != "method"},
                                          **common)

@@ -129,6 +129,12 @@ def test_a_ray_that_cannot_start_is_one_line_exit_2(tmp_path):
     assert res.returncode == 2 and "is not HOST:PORT" in error_line(res)
 
 
+def test_pinned_workers_are_refused_on_ray(tmp_path):
+    res = waiter("train", "--seeds", "0,1", "--ray", "--pin-workers", "--steps", "64", "--out", tmp_path / "t")
+    assert res.returncode == 2 and "--pin-workers cannot be used on Ray" in error_line(res)
+    assert not (tmp_path / "t").exists()
+
+
 def test_without_ray_the_flag_names_the_extra(tmp_path):
     code = ("import sys; sys.modules['ray'] = None; import waiter_cli; "
             f"sys.exit(waiter_cli.main(['bench', '--ray', '--episodes', '1', '--methods', 'naive', '--out', "

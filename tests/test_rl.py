@@ -2,6 +2,7 @@
 vectorized workers, Monitor/EvalCallback/CheckpointCallback, sidecars, YAML, predict, TensorBoard),
 bad input, and learning (slow)."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -178,6 +179,20 @@ def test_module_form_ids_work_in_forkserver_subproc_workers(method):
         venv.close()
     assert obs.shape[0] == 2 and np.all(np.isfinite(obs2)) and rewards.shape == (2,)
     assert not np.array_equal(obs2[0], obs2[1]) or method == "scratch"  # seeds 0 and 1: other worlds
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two CPUs")
+def test_pinned_workers_each_keep_a_cpu_of_their_own():
+    cfg = TrainConfig(n_envs=2, pin_workers=True)
+    venv = vector_env(cfg)
+    try:
+        cpus = [os.sched_getaffinity(p.pid) for p in venv.processes]
+        venv.reset()  # the pinned workers still step
+    finally:
+        venv.close()
+    assert all(len(c) == 1 for c in cpus) and cpus[0] != cpus[1]
+    assert cpus[0] | cpus[1] <= os.sched_getaffinity(0)
 
 
 def test_training_writes_policy_sidecar_best_model_checkpoints_and_evaluations(tmp_path):
