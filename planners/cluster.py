@@ -201,14 +201,14 @@ def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConf
     peak memory; ``finish(episodes, executor)`` of them if given, else the pair.
 
     Ray's start and its shutdown are mostly waiting, so the driver's own work runs meanwhile, in
-    threads: each of the callables ``prepare`` while Ray starts, ``finish`` while it shuts down."""
+    threads: each of the callables ``prepare`` from before Ray starts until the first episodes run
+    (the tasks do not wait for it), ``finish`` while Ray shuts down."""
     prepare = list(prepare or ())
     with ThreadPoolExecutor(max(len(prepare), 1), thread_name_prefix="waiter-driver") as driver:
         prepared = [driver.submit(f) for f in prepare]
         with ray_session(cluster, "waiter bench --ray") as ray:
-            for job in prepared:
-                job.result()
-            episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster)
+            episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster,
+                                                        lambda: [job.result() for job in prepared])
             cpus = ray.cluster_resources().get("CPU", 0.0)
             executor = _executor(cluster, cpus, infos, retried, wall)
             if finish is None:
@@ -217,14 +217,17 @@ def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConf
         return finished.result()
 
 
-def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig):
-    """Each episode a task, retried after its worker died: (episodes, infos, retried names, wall s)."""
+def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig, submitted=None):
+    """Each episode a task, retried after its worker died: (episodes, infos, retried names, wall s).
+    ``submitted()`` is called once every task is submitted, before the first result is awaited."""
     start = time.perf_counter()
     ledger = ray.remote(num_cpus=0)(AttemptLedger).remote()
     task = ray.remote(num_cpus=1, max_retries=cluster.max_retries)(bench_episode_task)
     config_ref, nominal_ref, policies = ray.put(config), ray.put(nominal), ray.put(_policy_files(config))
     refs = {task.remote(bench, config_ref, nominal_ref, v, m, policies, ledger, f"{i}:{m}:{v.family}:{v.index}"): i
             for i, (v, m) in enumerate(specs)}
+    if submitted is not None:
+        submitted()
     episodes, infos = [None] * len(specs), [None] * len(specs)
     retried = []
     pending = list(refs)
