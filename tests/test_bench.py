@@ -136,20 +136,26 @@ def test_an_episode_depends_on_its_method_draw_and_seed_alone(scenario):
     assert strip(run_episode_spec(config, scenario, v1, "naive")) == strip(first)
 
 
-def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenario, tmp_path, monkeypatch):
-    """The draws move the cups and change mu, which are parameters of the compiled OCP: two draws,
-    two different plans, one transcription, one compile."""
+@pytest.fixture
+def compiles(tmp_path, monkeypatch):
+    """The libraries each compile ran cc for, in an empty compile cache (tmp_path)."""
     import planners.ocp_nlp as ocp_nlp
 
-    monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))  # an empty cache: this process compiles
-    compiles = []
+    monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))
+    counts = []
     real = ocp_nlp._compile
 
     def counted(cc, flags, jobs):
-        compiles.append(len(jobs))
+        counts.append(len(jobs))
         return real(cc, flags, jobs)
 
     monkeypatch.setattr(ocp_nlp, "_compile", counted)
+    return counts
+
+
+def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenario, compiles):
+    """The draws move the cups and change mu, which are parameters of the compiled OCP: two draws,
+    two different plans, one transcription, one compile."""
     config = BenchConfig(episodes=2, families=("randomized",), methods=("planner",), seed=5, progress=False)
     methods = bench.Methods(config, scenario)
     plans = [methods._plan(variant_scenarios(scenario, v)[0]) for v in draw_variants(config, scenario)]
@@ -157,20 +163,9 @@ def test_a_worker_compiles_the_planner_once_for_all_its_randomized_draws(scenari
     assert compiles == [3]  # constraints, Jacobian and Hessian, compiled together once
 
 
-def test_the_driver_compiles_what_every_local_worker_needs(scenario, tmp_path, monkeypatch):
+def test_the_driver_compiles_what_every_local_worker_needs(scenario, compiles, tmp_path):
     """While Ray starts, the driver compiles the planner's OCP into the shared cache; a worker
     planning any other draw of the family then loads those libraries and compiles nothing."""
-    import planners.ocp_nlp as ocp_nlp
-
-    monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))
-    compiles = []
-    real = ocp_nlp._compile
-
-    def counted(cc, flags, jobs):
-        compiles.append(len(jobs))
-        return real(cc, flags, jobs)
-
-    monkeypatch.setattr(ocp_nlp, "_compile", counted)
     config = BenchConfig(episodes=3, families=("randomized",), methods=("planner",), seed=7, progress=False)
     variants = draw_variants(config, scenario)
     bench.compile_for_workers(config, scenario, variants)
