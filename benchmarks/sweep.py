@@ -10,7 +10,8 @@ each pair's speedup compares runs a minute apart. Prints one JSON object as its 
   first plan, the Ray run in its driver while Ray starts (its workers load it);
 - speedup: the median of the pairs' serial_s / ray_s (target >= 1.6 on the project's 2-core
   machine), speedups: each pair's;
-- rows_identical: the two bench.csv files are equal in every pair;
+- rows_identical: the two bench.csv files are equal in every pair (if not, it exits 1 after
+  printing);
 - worker_rss_mb: the largest peak resident memory (VmHWM) of a Ray worker, MB;
 - plans_per_worker: the motions each worker planned (one per distinct scenario);
 - ocps_compiled_per_worker: the OCPs each worker built, its C compiled or loaded (1: the draws
@@ -105,6 +106,8 @@ def main() -> None:
               "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2),
               "parallel_capacity": round(capacity, 2)}
     print(json.dumps(result))
+    if not result["rows_identical"]:
+        sys.exit("sweep: the Ray run's bench.csv differs from the serial run's (rows_identical false)")
 
 
 if __name__ == "__main__":

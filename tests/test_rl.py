@@ -188,7 +188,7 @@ def test_pinned_workers_each_keep_a_cpu_of_their_own():
     venv = vector_env(cfg)
     try:
         cpus = [os.sched_getaffinity(p.pid) for p in venv.processes]
-        venv.reset()  # the pinned workers still step
+        venv.reset()  # the pinned workers still answer
     finally:
         venv.close()
     assert all(len(c) == 1 for c in cpus) and cpus[0] != cpus[1]
