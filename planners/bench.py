@@ -583,11 +583,12 @@ def run_bench(config: BenchConfig, out: str | Path, cluster=None) -> BenchReport
         methods = worker_methods(config, nominal)
         return report(episodes, {"executor": "serial", "retries": 0, "motions_built": dict(methods.built),
                                  "ocps_built": methods.transcriptions.built})
-    prepare = [records]
-    if cluster.address is None:  # local workers share this machine's compile cache: fill it while Ray starts
-        prepare.append(partial(compile_for_workers, config, nominal, variants))
+    # local workers share this machine's compile cache: fill it while Ray starts; the records need
+    # a core the episodes leave free (planners.cluster.run_bench_episodes)
+    prepare = [partial(compile_for_workers, config, nominal, variants)] if cluster.address is None else []
     # the cluster gets this module: planners.cluster does not import planners.bench, nor it cluster
-    return cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs, prepare=prepare, finish=report)
+    return cluster.run_bench_episodes(sys.modules[__name__], config, nominal, specs, prepare=prepare,
+                                      spare=[records], finish=report)
 
 
 def compile_for_workers(config: BenchConfig, nominal: Scenario, variants: list) -> None:

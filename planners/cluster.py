@@ -3,13 +3,17 @@
 Needs the [cluster] extra (``pip install "waiter[cluster]"``: Ray with Tune). Ray is imported only
 here, and only when asked for.
 
-Bench: each (method, scenario draw) episode is one Ray task (``max_retries=1``: a worker that dies
-mid-episode is replaced and the episode run again) calling ``planners.bench.run_episode_spec``,
-whose result depends only on (method, draw, seed). Each worker process keeps its own
-``planners.bench.Methods`` (``worker_methods``): the RL policy loaded once, the naive duration found
-once, and the motions of the last scenarios it planned, each plan with the OCP it built and compiled
-(the paper family's draws repeat: one plan and one C compile per worker). A small actor, the
-``AttemptLedger``, counts the attempts of each episode, so a retry is known and reported.
+Bench: each (method, scenario draw) episode is one Ray task calling
+``planners.bench.run_episode_spec``, whose result depends only on (method, draw, seed). Each worker
+process keeps its own ``planners.bench.Methods`` (``worker_methods``): the RL policy loaded once, the
+naive duration found once, and the motions of the last scenarios it planned, each plan with the OCP
+it built and compiled (the paper family's draws repeat: one plan and one C compile per worker).
+
+Retries: a task whose worker or node died (``WORKER_DIED``) is submitted again by the driver, up to
+``ClusterConfig.max_retries`` times (``_as_completed``), so the driver knows which episode or seed
+ran twice and reports it. The tasks themselves have Ray's ``max_retries=0``: Ray's own retry would
+hide the second attempt, and telling it apart from inside the task needs an actor, one more
+process to start before the first episode.
 
 Train: each seed is one Ray task that calls ``planners.rl.train`` in a temporary folder and returns
 the files it wrote, which the driver writes under ``--out``; with a hyperparameter grid
@@ -39,11 +43,11 @@ from tqdm import tqdm
 from waiter_env.atomic import atomic_path, write_json
 from waiter_env.errors import MissingExtraError, WaiterError
 
-from .ray_ledger import AttemptLedger
-
 EXTRA = "cluster"
 # keep a local Ray light: no usage reports, no dashboard (ray_session), a small object store
 RAY_ENV_DEFAULTS = {"RAY_USAGE_STATS_ENABLED": "0"}
+# the errors of a task whose process or node died (not of its code): the driver runs it again
+WORKER_DIED = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError")
 
 
 class ClusterError(WaiterError):
@@ -90,9 +94,9 @@ class ClusterConfig:
         if self.object_store_mb < 80:  # Ray refuses less than 75 MiB
             raise ClusterError(f"object_store_mb must be >= 80, got {self.object_store_mb}")
 
-    def run_bench_episodes(self, bench, config, nominal, specs: list, prepare=(), finish=None):
+    def run_bench_episodes(self, bench, config, nominal, specs: list, prepare=(), spare=(), finish=None):
         """``run_bench_episodes`` on this cluster (what ``planners.bench.run_bench`` calls)."""
-        return run_bench_episodes(bench, config, nominal, specs, self, prepare, finish)
+        return run_bench_episodes(bench, config, nominal, specs, self, prepare, spare, finish)
 
 
 def _check_reachable(address: str, timeout_s: float) -> None:
@@ -175,41 +179,49 @@ def _local_policies(config, files: dict):
     return replace(config, **changes) if changes else config
 
 
-def bench_episode_task(bench, config, nominal, variant, method: str, policies: dict, ledger, key: str):
+def bench_episode_task(bench, config, nominal, variant, method: str, policies: dict):
     """One bench episode in a Ray worker (``bench``: the module ``planners.bench``, passed in so that
-    this module does not import it back): (Episode, facts about the worker, the ledger's reply with
-    this attempt's number). The worker does not wait for the ledger: a task blocked in ``ray.get``
-    hands its CPU back, and Ray would start one more worker meanwhile."""
+    this module does not import it back): (Episode, facts about the worker)."""
     import ray
 
     run_episode_spec, worker_methods = bench.run_episode_spec, bench.worker_methods
-    attempt = ledger.begin.remote(key)
     config = _local_policies(config, policies)
     episode = run_episode_spec(config, nominal, variant, method)
     methods = worker_methods(config, nominal)
     return episode, {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(), "rss_mb": peak_rss_mb(),
-                     "motions_built": dict(methods.built), "ocps_built": methods.transcriptions.built}, attempt
+                     "motions_built": dict(methods.built), "ocps_built": methods.transcriptions.built}
 
 
 def _episode_name(variant, method: str) -> str:
     return f"{method} on {variant.family} draw {variant.index}"
 
 
-def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig, prepare=(), finish=None):
+def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConfig, prepare=(), spare=(),
+                       finish=None):
     """The bench's episodes ``specs`` [(Variant, method)] as Ray tasks (``bench``: the module
     ``planners.bench``), in the order of ``specs``, and what happened: retries, workers, their
     peak memory; ``finish(episodes, executor)`` of them if given, else the pair.
 
-    Ray's start and its shutdown are mostly waiting, so the driver's own work runs meanwhile, in
-    threads: each of the callables ``prepare`` from before Ray starts until the first episodes run
-    (the tasks do not wait for it), ``finish`` while Ray shuts down."""
-    prepare = list(prepare or ())
-    with ThreadPoolExecutor(max(len(prepare), 1), thread_name_prefix="waiter-driver") as driver:
-        prepared = [driver.submit(f) for f in prepare]
+    The driver's own work runs in threads beside the episodes, where it takes no CPU from them:
+    the callables ``prepare`` from before Ray starts (the tasks do not wait for them), ``spare``
+    once a local worker has no episode left to start (at once on a remote cluster), ``finish``
+    while Ray shuts down."""
+    prepare, spare = list(prepare or ()), list(spare or ())
+    with ThreadPoolExecutor(max(len(prepare) + len(spare), 1), thread_name_prefix="waiter-driver") as driver:
+        jobs = [driver.submit(f) for f in prepare]
+
+        def start_spare():  # once, however often called
+            jobs.extend(driver.submit(f) for f in spare)
+            spare.clear()
+
+        if cluster.address is not None:  # the workers are elsewhere: this machine is spare already
+            start_spare()
         with ray_session(cluster, "waiter bench --ray") as ray:
-            episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster,
-                                                        lambda: [job.result() for job in prepared])
             cpus = ray.cluster_resources().get("CPU", 0.0)
+            episodes, infos, retried, wall = _run_tasks(ray, bench, config, nominal, specs, cluster, start_spare, cpus)
+            start_spare()
+            for job in jobs:
+                job.result()
             executor = _executor(cluster, cpus, infos, retried, wall)
             if finish is None:
                 return episodes, executor
@@ -217,32 +229,52 @@ def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConf
         return finished.result()
 
 
-def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig, submitted=None):
-    """Each episode a task, retried after its worker died: (episodes, infos, retried names, wall s).
-    ``submitted()`` is called once every task is submitted, before the first result is awaited."""
+def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig, on_spare, cpus: float):
+    """Each episode a task: (episodes, infos, the names of those run again, wall s). ``on_spare()``
+    is called whenever fewer episodes are left than the cluster has ``cpus``."""
     start = time.perf_counter()
-    ledger = ray.remote(num_cpus=0)(AttemptLedger).remote()
-    task = ray.remote(num_cpus=1, max_retries=cluster.max_retries)(bench_episode_task)
+    task = ray.remote(num_cpus=1, max_retries=0)(bench_episode_task)
     config_ref, nominal_ref, policies = ray.put(config), ray.put(nominal), ray.put(_policy_files(config))
-    refs = {task.remote(bench, config_ref, nominal_ref, v, m, policies, ledger, f"{i}:{m}:{v.family}:{v.index}"): i
-            for i, (v, m) in enumerate(specs)}
-    if submitted is not None:
-        submitted()
-    episodes, infos = [None] * len(specs), [None] * len(specs)
-    retried = []
-    pending = list(refs)
+    episodes, infos, retried = [None] * len(specs), [None] * len(specs), []
+    left = len(specs)
     with tqdm(total=len(specs), desc="bench (ray)", unit="episode", disable=not config.progress) as bar:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                i = refs[ref]
-                episodes[i], infos[i], attempt = _result(ray, ref, _episode_name(*specs[i]), cluster)
-                infos[i]["attempt"] = ray.get(attempt)
-                if infos[i]["attempt"] > 0:
-                    retried.append(_episode_name(*specs[i]))
-                    bar.set_postfix(retries=len(retried), refresh=False)
-                bar.update(1)
+        for i, (episode, info), attempt in _as_completed(
+                ray, lambda i: task.remote(bench, config_ref, nominal_ref, *specs[i], policies), len(specs),
+                lambda i: _episode_name(*specs[i]), cluster):
+            episodes[i], infos[i] = episode, {**info, "attempt": attempt}
+            if attempt > 0:
+                retried.append(_episode_name(*specs[i]))
+                bar.set_postfix(retries=len(retried), refresh=False)
+            bar.update(1)
+            left -= 1
+            if left < cpus:
+                on_spare()
     return episodes, infos, retried, time.perf_counter() - start
+
+
+def _as_completed(ray, submit, count: int, name, cluster: ClusterConfig):
+    """(i, result, attempt) of the tasks ``submit(i)``, i < ``count``, as they finish. One whose worker
+    or node died is submitted again, ``cluster.max_retries`` times at most (``name(i)`` names it in
+    the error after that)."""
+    died = tuple(getattr(ray.exceptions, cls) for cls in WORKER_DIED)
+    refs = {submit(i): i for i in range(count)}
+    attempts, pending = [0] * count, list(refs)
+    while pending:
+        (ref,), pending = ray.wait(pending, num_returns=1)
+        i = refs.pop(ref)
+        try:
+            result = _result(ray, ref, name(i), died)
+        except died as exc:
+            if attempts[i] >= cluster.max_retries:
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise ClusterError(f"{name(i)}: its worker died {attempts[i] + 1} time(s) "
+                                   f"({type(exc).__name__}: {first})") from None
+            attempts[i] += 1
+            ref = submit(i)
+            refs[ref] = i
+            pending.append(ref)
+            continue
+        yield i, result, attempts[i]
 
 
 def _executor(cluster: ClusterConfig, cpus: float, infos: list, retried: list, wall: float) -> dict:
@@ -262,11 +294,13 @@ def _executor(cluster: ClusterConfig, cpus: float, infos: list, retried: list, w
             "worker_peak_rss_mb": max((w["peak_rss_mb"] for w in workers.values()), default=0.0)}
 
 
-def _result(ray, ref, name: str, cluster: ClusterConfig):
-    """ray.get of one task: a WaiterError raised inside stays itself; a worker that died too often
-    or another failure is one ClusterError line."""
+def _result(ray, ref, name: str, died: tuple):
+    """ray.get of one task: a WaiterError raised inside stays itself, a dead worker (``died``) is
+    re-raised for ``_as_completed`` to retry, any other failure is one ClusterError line."""
     try:
         return ray.get(ref)
+    except died:
+        raise
     except ray.exceptions.RayTaskError as exc:
         cause = getattr(exc, "cause", None)
         if isinstance(cause, WaiterError):
@@ -274,8 +308,7 @@ def _result(ray, ref, name: str, cluster: ClusterConfig):
         raise ClusterError(f"{name} failed in its worker: {type(cause).__name__}: {cause}") from None
     except ray.exceptions.RayError as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ClusterError(f"{name}: its worker died {cluster.max_retries + 1} time(s) "
-                           f"({type(exc).__name__}: {first})") from None
+        raise ClusterError(f"{name}: {type(exc).__name__}: {first}") from None
 
 
 # --- training --------------------------------------------------------------------------------
@@ -383,11 +416,6 @@ def _write_files(folder: Path, files: dict) -> None:
             tmp.write_bytes(data)
 
 
-def _seed_task(config, ledger, key: str):
-    attempt = ledger.begin.remote(key)  # not waited for here (see bench_episode_task)
-    return train_one(config), attempt
-
-
 def _tune_trial(params: dict, configs=None) -> None:
     """A Ray Tune trial: one grid point and seed; reports the final evaluation, with the files as
     the trial's checkpoint."""
@@ -437,27 +465,23 @@ def train_seeds(configs: dict, seeds: tuple[int, ...], out: str | Path, cluster:
 
 
 def _train_ray(configs: dict, seeds, out: Path, cluster: ClusterConfig) -> list:
+    jobs = [(label, seed) for label in configs for seed in seeds]
     with ray_session(cluster, "waiter train --ray") as ray:
-        ledger = ray.remote(num_cpus=0)(AttemptLedger).remote()
-        refs = {}
-        for label, config in configs.items():
-            task = ray.remote(num_cpus=config.n_envs, max_retries=cluster.max_retries)(_seed_task)
-            for seed in seeds:
-                ref = task.remote(replace(config, seed=seed, progress=False), ledger, _folder(label, seed))
-                refs[ref] = (label, seed)
-        runs, pending = [], list(refs)
-        with tqdm(total=len(refs), desc="training (ray)", unit="run") as bar:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    label, seed = refs[ref]
-                    result, attempt = _result(ray, ref, f"training {_folder(label, seed)}", cluster)
-                    result["attempt"] = ray.get(attempt)
-                    _write_files(out / _folder(label, seed), result.pop("files"))
-                    runs.append({**result, "point": label, "folder": _folder(label, seed)})
-                    bar.update(1)
-    order = [(label, seed) for label in configs for seed in seeds]
-    return sorted(runs, key=lambda r: order.index((r["point"], r["seed"])))
+        tasks = {label: ray.remote(num_cpus=config.n_envs, max_retries=0)(train_one)
+                 for label, config in configs.items()}
+
+        def submit(i: int):
+            label, seed = jobs[i]
+            return tasks[label].remote(replace(configs[label], seed=seed, progress=False))
+
+        runs = [None] * len(jobs)
+        with tqdm(total=len(jobs), desc="training (ray)", unit="run") as bar:
+            for i, result, attempt in _as_completed(ray, submit, len(jobs),
+                                                    lambda i: f"training {_folder(*jobs[i])}", cluster):
+                _write_files(out / _folder(*jobs[i]), result.pop("files"))
+                runs[i] = {**result, "attempt": attempt, "point": jobs[i][0], "folder": _folder(*jobs[i])}
+                bar.update(1)
+    return runs
 
 
 def _train_tune(configs: dict, seeds, out: Path, cluster: ClusterConfig) -> list:

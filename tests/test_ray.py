@@ -15,7 +15,15 @@ from test_cli_errors import error_line, waiter
 pytest.importorskip("ray", reason="needs the [cluster] extra")
 
 from planners.bench import BenchConfig, run_bench  # noqa: E402
-from planners.cluster import ClusterConfig, ClusterError, grid_configs, parse_seeds, summarize  # noqa: E402
+from planners.cluster import (  # noqa: E402
+    ClusterConfig,
+    ClusterError,
+    _as_completed,
+    grid_configs,
+    parse_seeds,
+    ray_session,
+    summarize,
+)
 
 METHODS4 = ("planner", "toppra", "rl", "naive")  # 4 episodes: every method on one randomized draw
 BENCH_ARGS = ("--episodes", "1", "--families", "randomized", "--seed", "3")
@@ -91,6 +99,8 @@ def test_bench_on_a_local_ray_gives_the_serial_rows(serial, before, tmp_path):
     strip = lambda e: {k: v for k, v in e.items() if k != "wall_s"}
     assert [strip(e) for e in meta["episodes"]] == [strip(e) for e in ser["episodes"]]
     assert "bench (ray)" in res.stderr and "4/4" in res.stderr  # the tqdm bar counted every episode
+    records = lambda folder: sorted(p.name for p in (folder / "variants").iterdir())  # noqa: E731
+    assert records(out) == records(serial) != []  # written on a core the episodes left free
     assert ray_processes() <= before  # the local Ray is gone with the command
 
 
@@ -116,6 +126,27 @@ def test_a_worker_killed_mid_episode_is_retried_and_the_table_is_whole(serial, b
     got, want = rows(out / "bench.csv"), rows(serial / "bench.csv")
     assert list(got) == ["planner", "naive"]
     assert got["planner"] == want["planner"] and got["naive"] == want["naive"]
+    assert ray_processes() <= before
+
+
+def test_a_task_whose_worker_dies_runs_again_and_a_second_death_is_one_line(before, tmp_path):
+    """The driver's own retry (bench episodes and training seeds alike): it knows which task ran twice."""
+    def dies_first(marker: str) -> str:  # nested: Ray pickles it by value, the workers need no test module
+        if not os.path.exists(marker):
+            Path(marker).touch()
+            os.kill(os.getpid(), signal.SIGKILL)  # as the OOM killer would
+        return marker
+
+    markers = [str(tmp_path / "first"), str(tmp_path / "second")]
+    Path(markers[1]).touch()  # only the first task's worker dies, once
+    with ray_session(ClusterConfig(num_cpus=2)) as ray:
+        task = ray.remote(num_cpus=1, max_retries=0)(dies_first)
+        runs = sorted(_as_completed(ray, lambda i: task.remote(markers[i]), 2, str, ClusterConfig()))
+        assert runs == [(0, markers[0], 1), (1, markers[1], 0)]  # (index, result, attempt)
+        Path(markers[0]).unlink()
+        with pytest.raises(ClusterError, match=r"^task 0: its worker died 1 time\(s\) \(WorkerCrashedError"):
+            list(_as_completed(ray, lambda i: task.remote(markers[0]), 1, lambda i: f"task {i}",
+                               ClusterConfig(max_retries=0)))
     assert ray_processes() <= before
 
 
