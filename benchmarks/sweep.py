@@ -2,7 +2,7 @@
 
 Runs `waiter bench --methods planner --families randomized --episodes N` twice in subprocesses,
 once serially and once with `--ray` (a local Ray with every CPU of the machine), in interleaved
-pairs (--repeats, default 3): this machine's speed drifts by more than the difference sought, so
+pairs (--repeats, default 5): this machine's speed drifts by more than the difference sought, so
 each pair's speedup compares runs a minute apart. Prints one JSON object as its last line:
 - serial_s, ray_s: the median wall time of each command, Python start-up and imports included in
   both, Ray's start-up and shutdown in ray_s. Each run starts with an empty compiled-OCP cache (its
@@ -21,7 +21,7 @@ each pair's speedup compares runs a minute apart. Prints one JSON object as its 
   right before the runs (2.0 on an idle 2-core machine; below, other work shares the cores and no
   speedup can reach 2).
 
-Usage: python benchmarks/sweep.py [EPISODES [OUT]] [--repeats N]   (default 16 episodes, 3 pairs; OUT
+Usage: python benchmarks/sweep.py [EPISODES [OUT]] [--repeats N]   (default 16 episodes, 5 pairs; OUT
 keeps every run's folder)
 """
 from __future__ import annotations
@@ -83,7 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("episodes", nargs="?", type=int, default=16, help="randomized episodes (default 16)")
     parser.add_argument("out", nargs="?", default=None, help="folder that keeps every run's output")
-    parser.add_argument("--repeats", type=int, default=3, help="(serial, Ray) pairs, interleaved (default 3)")
+    parser.add_argument("--repeats", type=int, default=5, help="(serial, Ray) pairs, interleaved (default 5)")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
     capacity = parallel_capacity()
