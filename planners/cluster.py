@@ -138,7 +138,19 @@ def ray_session(cluster: ClusterConfig, what: str = "--ray", tune: bool = False)
         yield ray
     finally:
         if started:
+            if cluster.address is None:
+                _stop_autoscaler_monitor(ray)
             ray.shutdown()
+
+
+def _stop_autoscaler_monitor(ray) -> None:
+    """Stop the local Ray's autoscaler monitor before ``ray.shutdown``, which would stop the GCS
+    first: the monitor's SIGTERM handler then reports to a GCS that is gone, and Ray SIGKILLs it
+    after a 1 s timeout (1.0 s of the 1.35 s of ``ray.shutdown``, measured with Ray 2.61). A local
+    Ray has nothing to autoscale. Ray's own Node API; a Ray without it shuts down as before."""
+    node = getattr(getattr(getattr(ray, "_private", None), "worker", None), "_global_node", None)
+    with contextlib.suppress(Exception):
+        node.kill_monitor(check_alive=False)
 
 
 def peak_rss_mb() -> float:
@@ -204,14 +216,16 @@ def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConf
 
     The driver's own work runs in threads beside the episodes, where it takes no CPU from them:
     the callables ``prepare`` from before Ray starts (the tasks do not wait for them), ``spare``
-    once a local worker has no episode left to start (at once on a remote cluster), ``finish``
-    while Ray shuts down."""
+    once a local worker has no episode left to start (at once on a remote cluster), both at a
+    lower CPU priority (``_lower_priority``); ``finish`` while Ray shuts down."""
     prepare, spare = list(prepare or ()), list(spare or ())
-    with ThreadPoolExecutor(max(len(prepare) + len(spare), 1), thread_name_prefix="waiter-driver") as driver:
-        jobs = [driver.submit(f) for f in prepare]
+    with ThreadPoolExecutor(max(len(prepare) + len(spare), 1), thread_name_prefix="waiter-driver",
+                            initializer=_lower_priority) as background, \
+            ThreadPoolExecutor(1, thread_name_prefix="waiter-report") as report:
+        jobs = [background.submit(f) for f in prepare]
 
         def start_spare():  # once, however often called
-            jobs.extend(driver.submit(f) for f in spare)
+            jobs.extend(background.submit(f) for f in spare)
             spare.clear()
 
         if cluster.address is not None:  # the workers are elsewhere: this machine is spare already
@@ -225,8 +239,24 @@ def run_bench_episodes(bench, config, nominal, specs: list, cluster: ClusterConf
             executor = _executor(cluster, cpus, infos, retried, wall)
             if finish is None:
                 return episodes, executor
-            finished = driver.submit(finish, episodes, executor)
+            finished = report.submit(finish, episodes, executor)
         return finished.result()
+
+
+BACKGROUND_NICE = 10
+
+
+def _lower_priority() -> None:
+    """This thread (and the compiler it starts) at nice ``BACKGROUND_NICE``, so that it takes only
+    the CPU that Ray's start-up and the episodes leave: the driver's compile while Ray starts made
+    ``ray.init`` take 5.0-5.3 s instead of 4.0 s on 2 cores (measured). Linux keeps a nice value per
+    thread; elsewhere, or when it cannot be raised, the thread keeps its priority."""
+    if sys.platform.startswith("linux"):
+        import threading
+
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           max(os.getpriority(os.PRIO_PROCESS, 0), BACKGROUND_NICE))
 
 
 def _run_tasks(ray, bench, config, nominal, specs: list, cluster: ClusterConfig, on_spare, cpus: float):
