@@ -371,14 +371,20 @@ def build_model(config: TrainConfig, venv):
     arch = list(config.net_arch)
     tb = tensorboard_folder(config.tensorboard)
     if config.algo == "ppo":
-        return PPO("MlpPolicy", venv, learning_rate=config.learning_rate, n_steps=config.n_steps,
-                   batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
-                   gae_lambda=config.gae_lambda, ent_coef=config.ent_coef, clip_range=config.clip_range,
-                   policy_kwargs={"net_arch": {"pi": arch, "vf": arch}, "log_std_init": config.log_std_init},
-                   seed=config.seed, device="cpu", verbose=0, tensorboard_log=tb)
-    return SAC("MlpPolicy", venv, learning_rate=config.learning_rate, batch_size=config.batch_size,
-               gamma=config.gamma, learning_starts=min(5000, config.total_steps // 4),
-               policy_kwargs={"net_arch": arch}, seed=config.seed, device="cpu", verbose=0, tensorboard_log=tb)
+        model = PPO("MlpPolicy", venv, learning_rate=config.learning_rate, n_steps=config.n_steps,
+                    batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
+                    gae_lambda=config.gae_lambda, ent_coef=config.ent_coef, clip_range=config.clip_range,
+                    policy_kwargs={"net_arch": {"pi": arch, "vf": arch}, "log_std_init": config.log_std_init},
+                    seed=config.seed, device="cpu", verbose=0, tensorboard_log=tb)
+    else:
+        model = SAC("MlpPolicy", venv, learning_rate=config.learning_rate, batch_size=config.batch_size,
+                    gamma=config.gamma, learning_starts=min(5000, config.total_steps // 4),
+                    policy_kwargs={"net_arch": arch}, seed=config.seed, device="cpu", verbose=0, tensorboard_log=tb)
+    if tb is None:
+        # without one, learn() configures a logger whose folder is a new, empty /tmp/SB3-<date> per run
+        from stable_baselines3.common.logger import Logger
+        model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def tensorboard_folder(folder: str | None) -> str | None:

@@ -150,6 +150,33 @@ def test_a_task_whose_worker_dies_runs_again_and_a_second_death_is_one_line(befo
     assert ray_processes() <= before
 
 
+def test_a_local_session_leaves_none_of_its_processes(before):
+    """Its autoscaler monitor is stopped before ray.shutdown (planners.cluster._stop_autoscaler_monitor):
+    the monitor, the other Python daemons, the raylet, the GCS and the workers all end with it."""
+    with ray_session(ClusterConfig(num_cpus=2)) as ray:
+        ray.get(ray.remote(num_cpus=1)(lambda: os.getpid()).remote())
+        started = descendants(os.getpid())
+        assert any("monitor.py" in cmdline(p) for p in started)
+    assert not [cmdline(p) for p in started if Path(f"/proc/{p}").exists() and cmdline(p)]
+    assert ray_processes() <= before
+
+
+def test_the_drivers_background_jobs_run_at_a_lower_priority():
+    """The compile while Ray starts and the records on a spare core (run_bench_episodes): their threads
+    and the compiler they start at nice >= 10, the driver's own thread untouched."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from planners.cluster import BACKGROUND_NICE, _lower_priority
+
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    child_nice = "cut -d' ' -f19 /proc/self/stat"
+    with ThreadPoolExecutor(1, initializer=_lower_priority) as background:
+        assert background.submit(os.getpriority, os.PRIO_PROCESS, 0).result() >= BACKGROUND_NICE
+        spawned = background.submit(subprocess.run, ["sh", "-c", child_nice], capture_output=True, text=True)
+        assert int(spawned.result().stdout) >= BACKGROUND_NICE
+    assert os.getpriority(os.PRIO_PROCESS, 0) == own
+
+
 def test_a_ray_that_cannot_start_is_one_line_exit_2(tmp_path):
     t0 = time.perf_counter()
     res = waiter("bench", "--ray", "127.0.0.1:1", "--episodes", "1", "--methods", "naive", "--out", tmp_path / "b")

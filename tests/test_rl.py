@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -195,7 +196,9 @@ def test_pinned_workers_each_keep_a_cpu_of_their_own():
     assert cpus[0] | cpus[1] <= os.sched_getaffinity(0)
 
 
-def test_training_writes_policy_sidecar_best_model_checkpoints_and_evaluations(tmp_path):
+def test_training_writes_policy_sidecar_best_model_checkpoints_and_evaluations(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
     cfg = TrainConfig(total_steps=128, n_envs=2, n_steps=32, batch_size=32, n_epochs=1, seed=1,
                       checkpoint_every=64, eval_every=64, eval_episodes=1, progress=False)
     result = train(cfg, tmp_path)
@@ -216,6 +219,7 @@ def test_training_writes_policy_sidecar_best_model_checkpoints_and_evaluations(t
     assert len(result.evaluation["success"]) == 1 and result.success_rate in (0.0, 1.0)
     assert result.files["curve"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(tmp_path.rglob("*.part*"))  # no temp file left behind
+    assert not list((tmp_path / "tmp").glob("SB3-*"))  # nor SB3's default logger folder
 
 
 def test_hyperparams_yaml_gives_the_shipped_config_and_flags_override():
