@@ -153,9 +153,10 @@ def test_a_task_whose_worker_dies_runs_again_and_a_second_death_is_one_line(befo
 def test_a_local_session_leaves_none_of_its_processes(before):
     """Its autoscaler monitor is stopped before ray.shutdown (planners.cluster._stop_autoscaler_monitor):
     the monitor, the other Python daemons, the raylet, the GCS and the workers all end with it."""
+    earlier = set(descendants(os.getpid()))  # e.g. multiprocessing's forkserver of other tests
     with ray_session(ClusterConfig(num_cpus=2)) as ray:
         ray.get(ray.remote(num_cpus=1)(lambda: os.getpid()).remote())
-        started = descendants(os.getpid())
+        started = set(descendants(os.getpid())) - earlier
         assert any("monitor.py" in cmdline(p) for p in started)
     assert not [cmdline(p) for p in started if Path(f"/proc/{p}").exists() and cmdline(p)]
     assert ray_processes() <= before
