@@ -249,7 +249,7 @@ BACKGROUND_NICE = 10
 def _lower_priority() -> None:
     """This thread (and the compiler it starts) at nice ``BACKGROUND_NICE``, so that it takes only
     the CPU that Ray's start-up and the episodes leave: the driver's compile while Ray starts made
-    ``ray.init`` take 5.0-5.3 s instead of 4.0 s on 2 cores (measured). Linux keeps a nice value per
+    ``ray.init`` take 3.9-4.1 s instead of 2.8 s on 2 cores (measured). Linux keeps a nice value per
     thread; elsewhere, or when it cannot be raised, the thread keeps its priority."""
     if sys.platform.startswith("linux"):
         import threading
