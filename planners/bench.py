@@ -1,36 +1,45 @@
-"""The planner-vs-RL benchmark (``waiter bench``): four methods on the same scenarios and seeds.
+"""The planner-vs-RL benchmark (``waiter bench``): the methods on the same scenarios and seeds.
 
 Methods, all played in WaiterEnv's "jerk" mode on the same plant:
-  planner  the time-optimal plan (planners.ocp.plan), replanned for every scenario, replayed by
-           ``PlannedTrajectoryPolicy``;
-  toppra   the TOPP-RA level-tray s(t) (planners.toppra_baseline), replanned for every scenario,
-           replayed the same way (its s_ddot jumps: the env's jerk limit rounds them off);
+  planner  the time-optimal plan (planners.ocp.plan) for the scenario the methods know (below),
+           replayed open loop by ``PlannedTrajectoryPolicy``;
+  planner-robust  the robust plan (``plan(..., robust=True)``, planners.robust): its constraints
+           hold in every world of the known scenario's ``[uncertainty]``; told a world exactly
+           (no ranges), it is the planner's plan;
+  oracle   the planner told the cups' true world (mu, points, mass, fill; ``oracle_scenario``),
+           on the nominal robot like every method: the reference for t_e;
+  toppra   the TOPP-RA level-tray s(t) (planners.toppra_baseline) at the low end of the known
+           mu range, replayed the same way (its s_ddot jumps: the env's jerk limit rounds them off);
   rl       the from-scratch RL policy (default: the shipped PPO, ``planners.rl.SHIPPED_POLICY``);
-  rl-residual  residual RL on the toppra row's motion (``planners.rl_residual``): the trained
-           policy (default ``planners.rl.SHIPPED_RESIDUAL_POLICY``) tilts the tray and scales the
-           timing of the same TOPP-RA reference, replanned for every scenario;
+  rl-residual  residual RL on TOPP-RA's motion at the known mu (``planners.rl_residual``): the
+           trained policy (default ``planners.rl.SHIPPED_RESIDUAL_POLICY``) tilts the tray and
+           scales the timing of that reference;
   naive    a level-tray motion at a constant, low speed with smooth (jerk-continuous) ramps, its
            duration fixed once on the nominal scenario so that every cup sticks with margin
            (stick ratio <= ``naive_stick_ratio`` at mu - 15 %) and velocities and torques stay
            below ``naive_limit_ratio`` of their limits. It is not replanned.
 
-Scenario families:
-  paper       the paper's scenario, N episodes (the plant is deterministic: they repeat);
+Scenario families, and what the methods know of each world:
+  paper       the paper's scenario, N episodes (the plant is deterministic: they repeat). The
+              methods know it, ranges included; the plant runs its [truth] robot and nominal cups.
   randomized  N seeded draws around it: mu x U(0.85, 1.15); each cup's (x, y) in E shifted by
               U(-10, 10) mm; a seeded random true robot (``Scenario.with_random_truth``: link
               masses 5-20 % off, centres of mass 1-3 cm, friction 0.5-2x, a tray payload), and
-              the cup mass x U(0.9, 1.1).
-The planners see the scenario as a user would know it: the true mu and cup positions, but the
-nominal robot and cup mass; only the plant runs the true robot (the paper family's is the
-scenario's own [truth]). The env's feed-forward (eq. 11) is likewise the nominal model plus
-nominal cups (written as an identified-model file, see ``controller_model``).
+              the cup mass x U(0.9, 1.1). The methods are told the true mu and cup positions
+              exactly (no ranges), but not the robot or the cup mass.
+  uncertain   N seeded draws of the cups' truth from the scenario's ``[uncertainty]`` (mu, mass
+              factor, each cup's offset in its box, fill height), uniform in each range, and a
+              seeded random true robot. Every method but the oracle knows only the nominal
+              scenario and its ranges; the truth reaches the plant and the judge.
+The env's feed-forward (eq. 11) is the known scenario's nominal model plus its nominal cups
+(written as an identified-model file, see ``controller_model``).
 
 Per episode: success (WaiterEnv's ``is_success``: s = 1 at rest, every cup within 1 mm, no joint
 velocity or torque beyond its full limit; and every check of ``waiter_env.checks.outcome_checks``,
 the ones `waiter run` and `waiter hil replay` judge by), t_e (the time of success), the largest cup
 slip, the largest constraint ratio (joint velocity, torque and non-slip eq. (18) against the full
 limits, and the chain's acceleration and jerk against theirs), the largest stick ratio against the
-full mu and ``friction_overrun`` (it went above 1: reported, not failed, as in ``waiter_env.checks``),
+cups' full true mu and ``friction_overrun`` (it went above 1: reported, not failed, as in ``waiter_env.checks``),
 and the energy, the integral of sum_j tau_j^2 over the episode (N^2 m^2 s).
 
 Every episode is one call of ``run_episode_spec``, which depends on (method, draw, seed) alone: it
@@ -67,8 +76,9 @@ from waiter_env.robot.model import stick_ratios
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory
 
-METHODS = ("planner", "toppra", "rl", "rl-residual", "naive")
-FAMILIES = ("paper", "randomized")
+METHODS = ("planner", "planner-robust", "oracle", "toppra", "rl", "rl-residual", "naive")
+FAMILIES = ("paper", "randomized", "uncertain")
+DEFAULT_FAMILIES = ("paper", "randomized")
 
 
 class BenchError(WaiterError, ValueError):
@@ -84,7 +94,7 @@ class BenchConfig:
     policy: str | None = None
     scenario: str = str(PAPER_SCENARIO)
     residual_policy: str | None = None  # rl-residual's policy zip (None: the shipped one)
-    families: tuple[str, ...] = FAMILIES
+    families: tuple[str, ...] = DEFAULT_FAMILIES
     methods: tuple[str, ...] = METHODS
     mu_spread: float = 0.15
     cup_shift_m: float = 0.010
@@ -123,7 +133,12 @@ class BenchConfig:
 # --- scenarios -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Variant:
-    """One scenario draw: factors and shifts applied to the nominal scenario (1 / 0: none)."""
+    """One scenario draw: factors and shifts applied to the nominal scenario (1 / 0: none).
+
+    In the randomized family the planners are told mu_factor and cup_shift_m; in the uncertain
+    family nobody is: cup_shift_m, payload_factor, true_mu and com_height_factor are the cups'
+    truth (``[truth]``), drawn from the scenario's ``[uncertainty]``.
+    """
 
     family: str
     index: int
@@ -131,6 +146,8 @@ class Variant:
     cup_shift_m: tuple = ()  # (n_cups, 2) x, y shifts in E, m
     truth_seed: int | None = None  # the plant's random true robot (None: the scenario's [truth])
     payload_factor: float = 1.0  # the cups' true mass over the nominal
+    true_mu: float | None = None  # the cups' true mu (uncertain family; None: the known one)
+    com_height_factor: float = 1.0  # the cups' true centre-of-mass height over the nominal
 
     @property
     def perturbed(self) -> bool:
@@ -140,11 +157,18 @@ class Variant:
 def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
     """The episodes' scenarios, family by family; the randomized ones from one seeded generator."""
     rng = np.random.default_rng(config.seed)
+    hidden = np.random.default_rng([config.seed, 1])  # the uncertain family's: the others' draws stay as they were
     out = []
     for family in config.families:
         for k in range(config.episodes):
             if family == "paper":
                 out.append(Variant("paper", k))
+                continue
+            if family == "uncertain":
+                truth = nominal.uncertainty.draw(hidden, nominal.cups.mu, nominal.cups.count)
+                out.append(Variant("uncertain", k, cup_shift_m=tuple(map(tuple, truth["cup_offsets_m"].tolist())),
+                                   truth_seed=int(hidden.integers(2**31)), payload_factor=truth["cup_mass_factor"],
+                                   true_mu=truth["mu"], com_height_factor=truth["com_height_factor"]))
                 continue
             out.append(Variant(
                 "randomized", k,
@@ -157,14 +181,37 @@ def draw_variants(config: BenchConfig, nominal: Scenario) -> list[Variant]:
 
 
 def variant_scenarios(nominal: Scenario, v: Variant) -> tuple[Scenario, Scenario]:
-    """(known, true): the scenario the planners see and the one the plant runs."""
+    """(known, true): the scenario the planners see and the one the plant runs.
+
+    paper: both the nominal scenario. randomized: the planners are told the draw's mu and cup
+    positions exactly (no ``[uncertainty]``), not the robot or the cup mass. uncertain: they know
+    the nominal scenario and its ranges; the plant runs the draw's true robot and cups.
+    """
     if not v.perturbed:
         return nominal, nominal
+    if v.family == "uncertain":
+        true = nominal.with_random_truth(v.truth_seed).with_cup_truth(
+            v.true_mu, v.payload_factor, np.asarray(v.cup_shift_m, float), v.com_height_factor)
+        return nominal, true
     cups = np.asarray(nominal.cups.positions_m, float).copy()
     cups[:, :2] += np.asarray(v.cup_shift_m)
-    known = nominal.replace(cups__mu=nominal.cups.mu * v.mu_factor, cups__positions_m=cups)
+    known = nominal.replace(cups__mu=nominal.cups.mu * v.mu_factor, cups__positions_m=cups, uncertainty={})
     true = known.with_random_truth(v.truth_seed).replace(cups__mass_kg=nominal.cups.mass_kg * v.payload_factor)
     return known, true
+
+
+def oracle_scenario(known: Scenario, true: Scenario) -> Scenario:
+    """What the oracle is told: the cups' true world (mu, points, mass, fill) exactly, on the
+    nominal robot like every method."""
+    cups = true.true_cups()
+    return known.replace(cups__mu=cups.mu, cups__positions_m=cups.positions_m, cups__mass_kg=cups.mass_kg,
+                         cups__com_height_m=cups.com_height, uncertainty={})
+
+
+def lowest_mu(known: Scenario) -> Scenario:
+    """``known`` at the low end of its mu range (TOPP-RA's row plans for it)."""
+    low = known.uncertainty.mu_range(known.cups.mu)[0]
+    return known if low == known.cups.mu else known.replace(cups__mu=low)
 
 
 def controller_model(known: Scenario, path: Path) -> Path:
@@ -283,9 +330,12 @@ class Episode:
     wall_s: float = float("nan")  # wall time of the whole episode (planning included), s
 
 
-def run_episode(env: gym.Env, policy, method: str, v: Variant, seed: int, reset_options=None) -> Episode:
+def run_episode(env: gym.Env, policy, method: str, v: Variant, seed: int, reset_options=None,
+                true_mu: float | None = None) -> Episode:
     """Play ``policy`` in ``env`` (a TimeLimit over WaiterEnv whose backend is an EnergyMeter) and
-    judge it: WaiterEnv's ``is_success`` (a legal motion included) and every check of ``outcome_checks``."""
+    judge it: WaiterEnv's ``is_success`` (a legal motion included) and every check of ``outcome_checks``.
+    The env's stick ratio is against the mu the controller knows; ``true_mu`` rescales it to the
+    cups' true mu (at the nominal cup points)."""
     obs, info = env.reset(seed=seed, options=reset_options)
     total = 0.0
     slip = np.zeros(len(info["cup_slip_m"]))
@@ -306,7 +356,7 @@ def run_episode(env: gym.Env, policy, method: str, v: Variant, seed: int, reset_
     failure = info["failure"]
     if failure is None and not success:
         failure = "; ".join(failures(checks)) or "time limit: not at rest at s = 1"
-    stick = float(info["episode_max_ratios"]["stick"])
+    stick = float(info["episode_max_ratios"]["stick"]) * (1.0 if true_mu is None else wrapped.mu / true_mu)
     return Episode(method, v.family, v.index, success, float(info["t_s"]) if success else None,
                    float(slip.max(initial=0.0)), max(family_max.values()), meter.energy, total, failure, family_max,
                    max_stick_ratio=stick, friction_overrun=friction_overrun(stick), checks=checks)
@@ -373,8 +423,10 @@ class Methods:
                                                self.config)
         return self._naive_found
 
-    def _cached(self, key: str, known: Scenario, build):
-        k = (key, json.dumps(known.to_dict(), sort_keys=True, default=str))
+    def _cached(self, key: str, known: Scenario, build, ignore: tuple = ()):
+        """``build(known)``, computed once per (key, known without the sections ``ignore``)."""
+        seen = {name: part for name, part in known.to_dict().items() if name not in ignore}
+        k = (key, json.dumps(seen, sort_keys=True, default=str))
         if k in self._plans:
             self._plans.move_to_end(k)
             return self._plans[k]
@@ -388,8 +440,9 @@ class Methods:
             self._plans.popitem(last=False)
         return value
 
-    def policy(self, method: str, known: Scenario, env: WaiterEnv):
-        """(policy, reset options), or a WaiterError if the method has no motion for ``known``."""
+    def policy(self, method: str, known: Scenario, env: WaiterEnv, oracle: Scenario | None = None):
+        """(policy, reset options), or a WaiterError if the method has no motion for ``known``;
+        ``oracle``: what the oracle is told (``oracle_scenario``; default ``known``)."""
         from .policies import PlannedTrajectoryPolicy
         from .rl import RLPolicy
 
@@ -402,16 +455,33 @@ class Methods:
                 return traj, None
             policy = residual_policy(env, known, self.residual_path, self._residual_model, traj)
             return policy, policy.reset_options()
-        build = {"planner": self._plan, "toppra": self._toppra, "naive": self._naive}[method]
-        traj = self._cached(method, known if method != "naive" else self.nominal, build)
+        traj = self.motion(method, known, oracle or known)
         if isinstance(traj, Exception):
             return traj, None
         policy = PlannedTrajectoryPolicy(traj, env.control_dt_s, scenario=known)
         return policy, policy.reset_options()
 
+    def motion(self, method: str, known: Scenario, oracle: Scenario):
+        """The trajectory (or the WaiterError) a planning method replays; the nominal plan ignores
+        ``[uncertainty]``, so the oracle and the planner share one when they are told the same."""
+        if method in ("planner", "oracle"):
+            return self._cached("planner", known if method == "planner" else oracle, self._plan, ("uncertainty",))
+        if method == "planner-robust":
+            if known.uncertainty.is_empty:  # told exactly: nothing to be robust against
+                return self._cached("planner", known, self._plan, ("uncertainty",))
+            return self._cached(method, known, self._plan_robust)
+        if method == "toppra":
+            return self._cached(method, lowest_mu(known), self._toppra)
+        return self._cached(method, self.nominal, self._naive)
+
     def _plan(self, known: Scenario) -> Trajectory:
         from .ocp import plan
         return plan(known, known.robot_model(), self._plan_options(), transcriptions=self.transcriptions)
+
+    def _plan_robust(self, known: Scenario) -> Trajectory:
+        from .ocp import plan
+        return plan(known, known.robot_model(), self._plan_options(), transcriptions=self.transcriptions,
+                    robust=True)
 
     def compile_planner(self, known: Scenario) -> None:
         """The planner's OCP for ``known`` built and compiled, not solved (``ocp.compile_ocp``)."""
@@ -537,11 +607,12 @@ def run_episode_spec(config: BenchConfig, nominal: Scenario, v: Variant, method:
     with one_math_thread(), tempfile.TemporaryDirectory(prefix="waiter_bench_") as tmp:
         env = make_bench_env(true, controller_model(known, Path(tmp) / "controller.json"), config.max_steps)
         try:
-            policy, options = methods.policy(method, known, env.unwrapped)
+            policy, options = methods.policy(method, known, env.unwrapped, oracle_scenario(known, true))
             if isinstance(policy, Exception):
                 episode = failed_episode(method, v, f"no motion: {policy}")
             else:
-                episode = run_episode(env, policy, method, v, episode_seed(config, v), options)
+                episode = run_episode(env, policy, method, v, episode_seed(config, v), options,
+                                      true_mu=true.true_cups().mu)
                 traj = getattr(policy, "trajectory", None)
                 episode.planned_t_e_s = None if traj is None else traj.t_e
         finally:
@@ -604,9 +675,13 @@ def compile_for_workers(config: BenchConfig, nominal: Scenario, variants: list) 
 
 
 def write_controller_records(nominal: Scenario, variants: list, folder: Path) -> None:
-    """The record of each draw's feed-forward model, ``folder/<family>_<index>_controller.json``."""
+    """The records of each draw: its feed-forward model, ``folder/<family>_<index>_controller.json``,
+    and the world the plant simulated, robot and cups (``Scenario.truth_report``), ``..._truth.json``."""
     for v in variants:
-        controller_model(variant_scenarios(nominal, v)[0], folder / f"{v.family}_{v.index:03d}_controller.json")
+        known, true = variant_scenarios(nominal, v)
+        name = f"{v.family}_{v.index:03d}"
+        controller_model(known, folder / f"{name}_controller.json")
+        write_json(folder / f"{name}_truth.json", true.truth_report())
 
 
 def bench_report(config: BenchConfig, nominal: Scenario, variants: list, out: Path, start: float,

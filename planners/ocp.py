@@ -138,10 +138,17 @@ class WaiterOcp:
         transcriptions: where to find (and keep) the transcription with its compiled C; the cup
             points, the payload and mu are parameters, so one serves every draw of a randomized
             family. None: built for this OCP alone.
+        cones: where the friction cones sit (``planners.robust.ConeSet``; default one per cup at
+            its nominal point). The model's cup frames must be these points (``with_cup_points``),
+            for the dense check.
+        ff_model: the model of the plan's ``tau_ff`` (default ``model``): the robust plan plans its
+            torques with the heaviest cups and feeds forward the nominal ones.
     """
 
     def __init__(self, scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
-                 transcriptions: TranscriptionCache | None = None):
+                 transcriptions: TranscriptionCache | None = None, cones=None, ff_model: RobotModel | None = None):
+        from .robust import nominal_cones
+
         t0 = time.perf_counter()
         self.scenario = scenario
         self.model = model or scenario.robot_model()
@@ -156,13 +163,15 @@ class WaiterOcp:
         self.spath = SymbolicPath(self.path)
         q123_0 = self.model.ik_wrist(self.path.position(0.0))
         self.wrist_start = self.model.level_tray_wrist(q123_0)
-        self.n_cups = scenario.cups.count
+        self.cones = nominal_cones(scenario) if cones is None else cones
+        self.n_cups = len(self.cones)  # non-slip rows: one per cone
+        self.ff_model = ff_model or self.model
         self.margin = scenario.limits.margin
         # the level-tray OCP moves s only: its decision states are (s, s_dot, s_ddot)
         x_free = np.arange(X_DIM) if self.options.tilt else np.array([0, 4, 8])
         u_free = np.arange(U_DIM) if self.options.tilt else np.array([0])
         load = self.robot.load()  # the cups and the payload enter as parameters: one compiled OCP for all
-        self.load_parameters = np.concatenate([load.cup_points_m.ravel("F"), load.last_body])
+        self.load_parameters = np.concatenate([np.asarray(self.cones.points_m, float).ravel(), load.last_body])
         self.n_params = self.n_cups + len(self.load_parameters)
         cache = transcriptions if transcriptions is not None else TranscriptionCache(size=1)
         self.nlp = cache.get(self._node_model(), self.n, self.k_jerk, x_free, u_free, self.n_params,
@@ -198,8 +207,21 @@ class WaiterOcp:
                           "torque": slice(9, 15), "non_slip": slice(15, 15 + self.n_cups)}
         self.motion_function = ca.Function("motion", [x], [q, qd, qdd], {"cse": True})
         p = ca.vertcat(mu, ca.vec(load.cup_points_m), load.last_body)
-        return NodeModel(ca.Function("node", [x, p], [g], {"cse": True}),
+        self.node_constraints = ca.Function("node", [x, p], [g], {"cse": True})
+        return NodeModel(self.node_constraints,
                          ca.Function("tray_normal_xy", [x], [R_IE[0:2, 2]], {"cse": True}))
+
+    def parameter_sensitivity(self) -> np.ndarray:
+        """dL/dp (n_params,) at the last solution: how the optimal cost (t_e plus the small jerk
+        term) moves with the NLP's parameters, to first order (the multipliers of the node rows
+        times their derivative in p; nothing else depends on p)."""
+        nd, rows, n = self.nlp.n_defects, self.nlp.n_rows, self.n
+        _, X, _ = self.nlp.unpack(self.last["w"])
+        lam = self.last["lam_g"][nd:nd + rows * (n + 1)].reshape(n + 1, rows).T
+        jac = self.node_constraints.factory("dg_dp", ["i0", "i1"], ["jac:o0:i1"]).map(n + 1)
+        lbw, ubw, lbg, ubg, p = self.bounds(self.last["mu"])
+        J = np.array(jac(X.T, np.repeat(p[:, None], n + 1, axis=1))).reshape(rows, n + 1, len(p))
+        return np.einsum("rk,rkp->p", lam, J)
 
     def _solver(self, warm: bool, wall_s: float | None = None):
         key = "warm" if warm else "cold"
@@ -278,8 +300,8 @@ class WaiterOcp:
     def contact_coefficients(self, mu: float) -> np.ndarray:
         """(n_cups,) each cup's cone coefficient: min(mu, r / h_com), so that one cone of eq. (18)
         keeps the cup from sliding and from tipping (``CupSpec.tip_ratio``); mu alone with
-        ``OcpOptions.tip=False``."""
-        return self.scenario.cups.contact_coefficients(mu, tip=self.options.tip)
+        ``OcpOptions.tip=False``; each cone's own (``ConeSet.coefficients``)."""
+        return self.cones.coefficients(mu, tip=self.options.tip)
 
     # --- initial guess ----------------------------------------------------------------------
     def initial_guess(self, baseline: LevelTrayPlan | None, stretch: float = 1.1) -> np.ndarray:
@@ -330,7 +352,7 @@ class WaiterOcp:
             if bad.size:
                 i = int(bad[0])
                 joint = i + 4 if family == "wrist_acceleration" else i + 1
-                what = f"cup {i + 1} slides or tips" if family == "non_slip" else \
+                what = f"{self.cones.label(i)} slides or tips" if family == "non_slip" else \
                     f"the {family.replace('_', ' ')} of joint {joint} is {abs(values[i]):.3f} x its 90 % limit"
                 raise PlanningError(f"infeasible limits: at the start pose (at rest, tray level) {what}")
 
@@ -391,7 +413,7 @@ class WaiterOcp:
         t_nodes, x_nodes, u = self.unpack(self.last["w"])
         if not self.options.tilt:
             raise PlanningError("the level-tray OCP's wrist is a function of s; use dense_motion instead")
-        return Trajectory.from_nodes(self.model, self.path, t_nodes, x_nodes, u, self.scenario.plant.dt_s, meta)
+        return Trajectory.from_nodes(self.ff_model, self.path, t_nodes, x_nodes, u, self.scenario.plant.dt_s, meta)
 
     def dense_motion(self):
         """t, q, qd, qdd, x on the dense grid for the last solution (either mode)."""
@@ -445,7 +467,7 @@ def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
 
 def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
          on_solved: Callable[[Trajectory], None] | None = None,
-         transcriptions: TranscriptionCache | None = None) -> Trajectory:
+         transcriptions: TranscriptionCache | None = None, robust: bool = False) -> Trajectory:
     """Plan the time-optimal waiter motion for a scenario (paper Sect. 3).
 
     Returns a Trajectory with the dense grid, tau_ff and ``meta`` (the plan.json content: scenario,
@@ -460,8 +482,16 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     ``on_solved(trajectory)`` is called with the motion once the OCP is solved, before the
     level-tray check; its ``meta`` is filled in afterwards (``waiter plan`` draws meanwhile).
     ``transcriptions``: a cache that keeps the compiled OCP for the next plan (``WaiterOcp``).
+    ``robust``: the constraints hold in every world of the scenario's ``[uncertainty]``
+    (``planners.robust``); ``meta["robust"]`` compares it with the nominal plan.
     """
     options = options or OcpOptions()
+    if robust:
+        from .robust import plan_robust
+        try:
+            return plan_robust(scenario, model, options, on_solved, transcriptions)
+        except UnreachableError as exc:
+            raise PlanningError(f"unreachable path: {exc}") from None
     model = planning_model(scenario, model, options)
     t_start = time.perf_counter()
     deadline = None if options.max_wall_s is None else t_start + options.max_wall_s
@@ -553,13 +583,15 @@ def baseline_check(scenario: Scenario, model: RobotModel, baseline: LevelTrayPla
 
 
 def plan_meta(scenario, ocp: WaiterOcp, reports, check, baseline: LevelTrayPlan | None, level: dict | None,
-              wall_s: float) -> dict:
-    """The plan.json content."""
+              wall_s: float, baseline_world: tuple | None = None) -> dict:
+    """The plan.json content; ``baseline_world``: the (scenario, model) TOPP-RA planned for, if
+    not the OCP's."""
     last = reports[-1]
     t_e = last.t_e
     level = level or {"t_e": None, "status": "not run", "iterations": 0, "constraint_ratio": None}
     toppra_t_e = baseline.t_e if baseline is not None else None
-    toppra_ratio = baseline_check(scenario, ocp.model, baseline)["constraint_ratio"] if baseline else None
+    world = baseline_world or (scenario, ocp.model)
+    toppra_ratio = baseline_check(*world, baseline)["constraint_ratio"] if baseline else None
     return {
         "scenario": scenario.to_dict(),
         "t_e": t_e,

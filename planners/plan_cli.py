@@ -22,12 +22,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
     p.add_argument("--model", default=None, help="identified model (identified.json); default: nominal URDF model")
     p.add_argument("--out", type=Path, default=Path("logs/plan"), help="output folder (default logs/plan)")
-    p.add_argument("--mu", type=float, default=None, help="cup friction coefficient (default: the scenario's)")
+    p.add_argument("--mu", type=float, default=None,
+                   help="cup friction coefficient, known exactly: the scenario's uncertainty.mu range is dropped "
+                        "(default: the scenario's mu)")
     p.add_argument("--intervals", type=int, default=None, help="shooting intervals (default: the scenario's, 250)")
     p.add_argument("--k-jerk", type=float, default=None,
                    help="weight k of u^T u in the cost, eq. (23) (default: the scenario's, the paper's 1e-5)")
     p.add_argument("--no-cup-payload", action="store_true",
                    help="leave the cups out of the torque constraint (eq. 29) and tau_ff (default: they load the tray)")
+    p.add_argument("--robust", action="store_true",
+                   help="hold the non-slip, tip-over and torque constraints in every world of the scenario's "
+                        "[uncertainty] ranges (lowest mu, each cup's position box and height range, heaviest cups); "
+                        "plan.json compares it with the nominal plan")
     p.add_argument("--no-level-check", action="store_true",
                    help="skip the level-tray OCP that checks the TOPP-RA baseline")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
@@ -47,7 +53,9 @@ def cmd_plan(args) -> int:
     if args.mu is not None:
         if not args.mu > 0:
             raise PlanOptionError(f"--mu must be > 0, got {args.mu}")
-        scenario = scenario.replace(cups__mu=args.mu)
+        # planned for this mu as if known exactly: its [uncertainty] range, if any, goes
+        ranges = {k: v for k, v in scenario.to_dict()["uncertainty"].items() if k != "mu"}
+        scenario = scenario.replace(cups__mu=args.mu, uncertainty=ranges)
     if args.k_jerk is not None:
         if not (args.k_jerk >= 0 and args.k_jerk < float("inf")):
             raise PlanOptionError(f"--k-jerk must be a finite number >= 0, got {args.k_jerk}")
@@ -64,7 +72,7 @@ def cmd_plan(args) -> int:
     out = Path(args.out)
     plots = None if args.no_plots else PlotsAlongside(scenario, model, out)
     try:
-        traj = plan(scenario, model, options, on_solved=plots.start if plots else None)
+        traj = plan(scenario, model, options, on_solved=plots.start if plots else None, robust=args.robust)
         traj.meta["model"] = str(args.model) if args.model else "nominal"
         traj.save(out / "plan.npz")
         if plots is not None:
@@ -87,6 +95,13 @@ def summary(meta: dict, out: Path) -> str:
                      f"tilting gains {lv['time_gained_by_tilting_s']:.3f} s ({lv['time_gained_by_tilting']:.1%})")
     lines.append("constraint ratios (dense grid, 90 % limits): " + ", ".join(
         f"{k} {r[k]:.4f}" for k in ("joint_velocity", "torque", "non_slip", "acceleration", "jerk") if k in r))
+    if "robust" in meta:
+        rb = meta["robust"]
+        lines.append(f"robust over {rb['worlds']} worlds: t_e {rb['t_e']:.4f} s against the nominal plan's "
+                     f"{rb['t_e_nominal']:.4f} s (x{rb['t_e_ratio']:.3f}); "
+                     + (f"{rb['binds_as']} binds" if rb["binds"] else "no range costs time")
+                     + " (first-order shares: " + ", ".join(f"{k} {1e3 * v:.1f} ms"
+                                                            for k, v in rb["cost_first_order_s"].items()) + ")")
     lines.append(f"active {meta['active_fraction']:.1%} of the motion; tilt max {meta['tilt_max_deg']:.1f} deg "
                  f"(paper 75), cup v_max {meta['cup_v_max_m_s']:.2f} m/s (6.2), a_max {meta['cup_a_max_m_s2']:.1f} "
                  f"m/s^2 (27), t_e paper 1.35 s")

@@ -48,11 +48,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
-        "bench", help="planner vs. TOPP-RA level tray vs. RL vs. a slow naive motion, on randomized scenarios",
-        description="Run the time-optimal plan, the TOPP-RA level-tray baseline, the RL policy and a slow "
-                    "level-tray motion on the paper's scenario and seeded randomized variants (mu +-15 %, "
-                    "cup positions +-10 mm, arm and payload mass +-10 %); writes bench.csv, bench.md, "
-                    "bench.json and bench.png to --out.",
+        "bench", help="planner (nominal, robust, oracle) vs. TOPP-RA level tray vs. RL vs. a slow naive motion",
+        description="Run the time-optimal plan (nominal, robust over [uncertainty], and the oracle told the true "
+                    "cups), the TOPP-RA level-tray baseline, the RL policies and a slow level-tray motion on the "
+                    "same worlds. Families: paper (the paper's scenario); randomized (mu +-15 % and cup positions "
+                    "+-10 mm that the planners are told, a random true robot, cup mass +-10 %); uncertain (the "
+                    "cups' mu, mass, positions and fill drawn from the scenario's [uncertainty] and hidden from "
+                    "every method but the oracle, a random true robot). Writes bench.csv, bench.md, bench.json "
+                    "and bench.png to --out.",
         epilog="example: waiter bench --out logs/bench --episodes 20")
     p.add_argument("--out", type=Path, default=Path("logs/bench"), help="output folder (default logs/bench)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per method and scenario family (default 20)")
@@ -63,9 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the rl-residual method's policy zip (default: the shipped residual PPO)")
     p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="nominal scenario TOML (default: the paper's)")
     p.add_argument("--families", default="paper,randomized",
-                   help="comma-separated scenario families: paper, randomized (default both)")
+                   help="comma-separated scenario families: paper, randomized, uncertain (default paper,randomized)")
     p.add_argument("--methods", default=None,
-                   help="comma-separated subset of planner,toppra,rl,rl-residual,naive (default all five)")
+                   help="comma-separated subset of planner,planner-robust,oracle,toppra,rl,rl-residual,naive "
+                        "(default all)")
     _ray_arguments(p, "each episode")
     p.set_defaults(func=cmd_bench)
 

@@ -75,7 +75,7 @@ def test_plant_scenario_runs_the_plan_on_another_world_and_the_run_fails_its_che
     """The paper's scenario with mu = 0.02: the cups slide, and `waiter run` says so (exit 1)."""
     path, three = bound_plan
     slick = tmp_path / "slick.toml"
-    slick.write_text(three.replace(cups__mu=0.02).to_toml())
+    slick.write_text(three.replace(cups__mu=0.02, uncertainty={}).to_toml())
     result = cli("run", path, "--plant-scenario", slick, "--out", tmp_path / "run", "--settle", "0.02")
     assert result.returncode == 1, result.stderr
     assert any(line.startswith("waiter run: check failed: cup_slip") for line in result.lines)

@@ -55,7 +55,7 @@ def paper_run(plan: Trajectory, kind: str, identified_path: Path | None = None, 
     summary). ``plant_mu``: the cups' friction in the plant, if not the scenario's."""
     scenario = load_scenario()
     model = feedforward_model(scenario.robot_model(), kind, identified_path, cups=scenario.cups)
-    plant_scenario = scenario if plant_mu is None else scenario.replace(cups__mu=plant_mu)
+    plant_scenario = scenario if plant_mu is None else scenario.replace(cups__mu=plant_mu, uncertainty={})
     with SimBackend(plant_scenario, q0=plan.q[0]) as backend:
         trace = execute_plan(plan, backend, FeedForward(model), settle_s=0.1, progress=False)
     return trace, trace.summary(scenario.limits.tau_max_nm)

@@ -10,7 +10,7 @@ from waiter_env.errors import ScenarioError
 from waiter_env.run.execute import reference
 from waiter_env.robot.truth import TruthSpec
 
-TALL = {"cups__radius_m": 0.02, "cups__height_m": 0.12, "cups__com_height_m": 0.06, "cups__mu": 0.5}
+TALL = {"cups__radius_m": 0.02, "cups__height_m": 0.12, "cups__com_height_m": 0.06, "cups__mu": 0.5, "uncertainty": {}}
 
 
 @pytest.fixture(scope="module")

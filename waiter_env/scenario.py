@@ -1,5 +1,6 @@
-"""The scenario: path, cups, limits, joint friction, OCP and plant settings, and the plant's true
-robot (``[truth]``, ``truth.py``), in one TOML file.
+"""The scenario: path, cups, limits, joint friction, OCP and plant settings, what the methods do
+not know exactly (``[uncertainty]``, ``uncertainty.py``), and the plant's true robot and cups
+(``[truth]``, ``truth.py``), in one TOML file.
 
 ``load_scenario`` validates everything and raises a one-line ``ScenarioError`` that names the
 field and the value: an unknown key, a wrong shape, a non-finite number, mu <= 0, a cup whose
@@ -25,6 +26,7 @@ from .robot.model import RobotModel
 from .robot.path import WristPath
 from .robot.truth import TruthSpec, check_physical, true_urdf, truth_report
 from .robot.wrist_ik import IKConfig
+from .uncertainty import UncertaintySpec
 
 PAPER_SCENARIO = SCENARIOS_DIR / "paper.toml"
 N = 6
@@ -155,6 +157,7 @@ class Scenario:
     friction: FrictionSpec
     ocp: OcpSpec
     plant: PlantSpec
+    uncertainty: UncertaintySpec = UncertaintySpec()
     truth: TruthSpec = TruthSpec()
     source: str = "<dict>"
 
@@ -213,8 +216,29 @@ class Scenario:
         return self.replace(truth=truth.to_dict())
 
     def with_random_truth(self, seed: int) -> "Scenario":
-        """A copy whose plant simulates the seeded random truth ``TruthSpec.random(seed)``."""
-        return self.with_truth(TruthSpec.random(seed, self.urdf.read_text()))
+        """A copy whose plant simulates the seeded random truth ``TruthSpec.random(seed)`` (the
+        cups' truth, if any, kept)."""
+        return self.with_truth(dataclasses.replace(TruthSpec.random(seed, self.urdf.read_text()),
+                                                   **self.truth.cup_fields()))
+
+    def with_cup_truth(self, mu: float | None = None, cup_mass_factor: float = 1.0, cup_offsets_m=None,
+                       com_height_factor: float = 1.0) -> "Scenario":
+        """A copy whose plant's cups have this truth (``TruthSpec``'s cup fields; the robot's truth kept)."""
+        cups = {"mu": mu, "cup_mass_factor": cup_mass_factor, "com_height_factor": com_height_factor,
+                "cup_offsets_m": None if cup_offsets_m is None else np.asarray(cup_offsets_m, float)}
+        return self.with_truth(dataclasses.replace(self.truth, **cups))
+
+    def true_cups(self) -> CupSpec:
+        """The cups the plant simulates: ``[cups]`` with the truth's mu, mass, offsets and fill.
+        Only the plant and the judges read it; the methods know ``[uncertainty]``'s ranges."""
+        cups, t = self.cups, self.truth
+        com = cups.com_height * t.com_height_factor
+        pos = np.array(cups.positions_m, float)
+        if t.cup_offsets_m is not None and np.shape(t.cup_offsets_m) == (cups.count, 2):
+            pos[:, :2] += t.cup_offsets_m
+        pos[:, 2] += com - cups.com_height
+        return dataclasses.replace(cups, positions_m=pos, mu=cups.mu if t.mu is None else float(t.mu),
+                                   mass_kg=cups.mass_kg * t.cup_mass_factor, com_height_m=com)
 
     def replace(self, **changes) -> "Scenario":
         """A copy with sections or ``section__field`` values changed, validated again."""
@@ -241,9 +265,26 @@ class Scenario:
         return true_urdf(self.urdf.read_text(), self.truth)
 
     def truth_report(self) -> dict:
-        """The true robot's parameters for a run's JSON (``truth.truth_report``)."""
-        return truth_report(self.urdf.read_text(), self.truth, self.friction.joint_friction,
-                            "nominal (no [truth] section)" if self.truth.is_nominal else self.truth.note or self.source)
+        """The true robot's parameters and the true cups for a run's JSON (``truth.truth_report``)."""
+        report = truth_report(self.urdf.read_text(), self.truth, self.friction.joint_friction,
+                              "nominal (no [truth] section)" if self.truth.is_nominal
+                              else self.truth.note or self.source)
+        cups = self.true_cups()
+        report["cups"] = {"mu": cups.mu, "mass_kg": cups.mass_kg, "positions_m": cups.positions_m.tolist(),
+                          "offsets_m": (cups.positions_m - self.cups.positions_m)[:, :2].tolist(),
+                          "com_height_m": cups.com_height, "nominal": bool(self.truth.cups_are_nominal),
+                          "within_uncertainty": self.truth_within_uncertainty()}
+        return report
+
+    def truth_within_uncertainty(self) -> bool:
+        """The cups' truth lies inside the ``[uncertainty]`` ranges (a truth outside them is allowed:
+        it tests what a method does when the world is not what it was told)."""
+        u, t, cups = self.uncertainty, self.truth, self.true_cups()
+        inside = lambda value, bounds: bounds[0] - 1e-12 <= value <= bounds[1] + 1e-12
+        offsets = np.abs(cups.positions_m - self.cups.positions_m)[:, :2]
+        return bool(inside(cups.mu, u.mu_range(self.cups.mu)) and inside(t.cup_mass_factor, u.mass_factor_range())
+                    and inside(t.com_height_factor, u.com_factor_range())
+                    and np.all(offsets <= u.position_box_m + 1e-12))
 
     def write_plant_urdf(self, out_dir: str | Path) -> Path:
         """Write ``plant.urdf`` (the URDF the plant loads, truth applied, cups left out) into
@@ -280,6 +321,8 @@ class Scenario:
                     raise ScenarioError(f"{src}: friction.{name}[{j}] must be >= 0, got {v}")
         _positive(src, "ocp.k_jerk", self.ocp.k_jerk, allow_zero=True)
         self._check_ranges()
+        self.uncertainty.check(src, self.cups.mu)
+        self._check_cup_truth()
         try:
             self.robot.ik_config
         except ValueError as exc:
@@ -287,6 +330,8 @@ class Scenario:
         try:
             check_physical(self._urdf_text(), self.truth, src)
             self._check_cups_on_tray()
+            self._check_uncertain_cups_on_tray()
+            self._check_cups_on_tray(self.true_cups(), "truth.cup_offsets_m")
         except UrdfError as exc:
             raise UrdfError(f"{src}: robot.urdf = {_show(self.robot.urdf)}: {exc}") from None
         self._check_path()
@@ -314,27 +359,77 @@ class Scenario:
         check_structure(parse_urdf(text))
         return text
 
-    def _check_cups_on_tray(self) -> None:
+    def _check_cups_on_tray(self, cups: CupSpec | None = None, where: str = "cups.positions_m") -> None:
+        """Every cup of ``cups`` (default ``[cups]``) on the tray top and touching no other; the
+        message names ``where``, the field that put it there."""
+        cups = self.cups if cups is None else cups
         tray = tray_footprint(self.urdf)
-        r = self.cups.radius_m
-        for i, (x, y, z) in enumerate(self.cups.positions_m):
+        r = cups.radius_m
+        for i, (x, y, z) in enumerate(cups.positions_m):
             if x - r < tray.x_min or x + r > tray.x_max or y - r < tray.y_min or y + r > tray.y_max:
                 raise ScenarioError(
-                    f"{self.source}: cups.positions_m[{i}] = ({x}, {y}) m: a cup of radius {r} m "
+                    f"{self.source}: {where}[{i}] puts cup {i + 1} at ({x:.4g}, {y:.4g}) m: a cup of radius {r} m "
                     f"leaves the tray x [{tray.x_min:.3f}, {tray.x_max:.3f}], y [{tray.y_min:.3f}, {tray.y_max:.3f}] m")
-            base = z - self.cups.com_height
+            base = z - cups.com_height
             if abs(base - tray.z_top) > 1e-3:
                 raise ScenarioError(
-                    f"{self.source}: cups.positions_m[{i}] z = {z} m puts the cup's base at z = {base:.4f} m, "
-                    f"not on the tray top z = {tray.z_top:.3f} m (its centre of mass is {self.cups.com_height} m "
+                    f"{self.source}: {where}[{i}] z = {z} m puts the cup's base at z = {base:.4f} m, "
+                    f"not on the tray top z = {tray.z_top:.3f} m (its centre of mass is {cups.com_height} m "
                     f"above its base: cups.com_height_m, default height_m / 2)")
-        pos = self.cups.positions_m[:, :2]
+        pos = cups.positions_m[:, :2]
         for i in range(len(pos)):
             for k in range(i + 1, len(pos)):
                 gap = np.linalg.norm(pos[i] - pos[k])
                 if gap < 2 * r:
-                    raise ScenarioError(f"{self.source}: cups {i + 1} and {k + 1} overlap: centres "
+                    raise ScenarioError(f"{self.source}: {where} makes cups {i + 1} and {k + 1} overlap: centres "
                                         f"{gap:.3f} m apart, radius {r} m")
+
+    def _check_uncertain_cups_on_tray(self) -> None:
+        """Every cup anywhere in its position box stays on the tray and touches no other, and its
+        centre of mass stays inside it over the whole height range."""
+        u, cups = self.uncertainty, self.cups
+        high = cups.com_height * u.com_factor_range()[1]
+        if not high < cups.height_m:
+            raise ScenarioError(f"{self.source}: {u.describe('com_height_factor', cups.mu)} puts the centre of "
+                                f"mass {high:.4g} m above the base, outside a cup {cups.height_m} m high")
+        d = u.position_box_m
+        if d == 0:
+            return
+        where = u.describe("cup_position_m", cups.mu)
+        for corner in ((d, d), (d, -d), (-d, d), (-d, -d)):
+            moved = np.array(cups.positions_m, float)
+            moved[:, :2] += corner
+            try:
+                self._check_cups_on_tray(dataclasses.replace(cups, positions_m=moved), "cups.positions_m")
+            except ScenarioError as exc:
+                if "overlap" not in str(exc):
+                    raise ScenarioError(f"{self.source}: {where} moves a cup off the tray: "
+                                        f"{str(exc).removeprefix(self.source + ': ')}") from None
+        pos = np.asarray(cups.positions_m, float)[:, :2]
+        for i in range(len(pos)):
+            for k in range(i + 1, len(pos)):
+                closest = np.linalg.norm(np.maximum(np.abs(pos[i] - pos[k]) - 2 * d, 0.0))
+                if closest < 2 * cups.radius_m:
+                    raise ScenarioError(f"{self.source}: {where} can make cups {i + 1} and {k + 1} overlap: their "
+                                        f"centres may come {closest:.3f} m close, radius {cups.radius_m} m")
+
+    def _check_cup_truth(self) -> None:
+        """The cups' truth: mu, mass and fill factors > 0 and plausible, one offset per cup, the
+        centre of mass inside the cup (the tray check follows with the URDF's)."""
+        t, src = self.truth, self.source
+        if t.mu is not None and not 0.0 < t.mu <= RANGES["cups.mu"][1]:
+            raise ScenarioError(f"{src}: truth.mu must be in (0, {RANGES['cups.mu'][1]:g}], got {t.mu:g}")
+        for name, bound in (("cup_mass_factor", 100.0), ("com_height_factor", 100.0)):
+            value = getattr(t, name)
+            if not 0.0 < value <= bound:
+                raise ScenarioError(f"{src}: truth.{name} must be in (0, {bound:g}], got {value:g}")
+        if t.cup_offsets_m is not None and np.shape(t.cup_offsets_m) != (self.cups.count, 2):
+            raise ScenarioError(f"{src}: truth.cup_offsets_m must be one [dx, dy] per cup, shape "
+                                f"({self.cups.count}, 2), got shape {np.shape(t.cup_offsets_m)}")
+        com = self.cups.com_height * t.com_height_factor
+        if not com < self.cups.height_m:
+            raise ScenarioError(f"{src}: truth.com_height_factor = {t.com_height_factor:g} puts the centre of mass "
+                                f"{com:.4g} m above the base, outside a cup {self.cups.height_m} m high")
 
     def _check_path(self) -> None:
         cp = self.path.control_points_m
@@ -359,7 +454,8 @@ class Scenario:
 
 
 _SECTION_TYPES = {"robot": RobotSpec, "path": PathSpec, "cups": CupSpec, "limits": Limits,
-                  "friction": FrictionSpec, "ocp": OcpSpec, "plant": PlantSpec, "truth": TruthSpec}
+                  "friction": FrictionSpec, "ocp": OcpSpec, "plant": PlantSpec, "uncertainty": UncertaintySpec,
+                  "truth": TruthSpec}
 
 
 def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:

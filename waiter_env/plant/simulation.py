@@ -179,10 +179,11 @@ class Plant:
         # the true robot: only the plant reads the scenario's [truth] (waiter_env/robot/truth.py)
         self.scenario = scenario
         self.friction = scenario.truth.friction(scenario.friction.joint_friction)
+        self.true_cups = scenario.true_cups()  # the cups' truth: mu, mass, placement, fill
         self._urdf_text = scenario.plant_urdf_text()
         self._load_text = self._urdf_text
         if self.config.with_cups:
-            self._load_text = cups.with_cups(self._urdf_text, scenario.cups, CUP_FOOT_RADIUS_M,
+            self._load_text = cups.with_cups(self._urdf_text, self.true_cups, CUP_FOOT_RADIUS_M,
                                              rotation=self.cup_rotation)
 
     def _build(self) -> None:
@@ -224,7 +225,7 @@ class Plant:
         links = [self._link_index(cups.cup_link_name(i)) for i in range(n)]
         slides = [[self._joint_index(cups.slide_joint_name(i, a)) for a in cups.SLIDE_AXES]
                   for i in range(n)]
-        return CupBodies(links, np.array(slides, int).reshape(n, 3), np.array(self.scenario.cups.positions_m, float))
+        return CupBodies(links, np.array(slides, int).reshape(n, 3), np.array(self.true_cups.positions_m, float))
 
     def _set_link_dynamics(self) -> None:
         """No hidden damping anywhere; mu on the cups and 1.0 elsewhere (PyBullet multiplies the
@@ -233,7 +234,7 @@ class Plant:
         for link in range(-1, c.getNumJoints(self.robot_id)):
             is_cup = link in self.cups.links
             c.changeDynamics(self.robot_id, link, linearDamping=0.0, angularDamping=0.0,
-                             jointDamping=0.0, lateralFriction=self.scenario.cups.mu if is_cup else 1.0,
+                             jointDamping=0.0, lateralFriction=self.true_cups.mu if is_cup else 1.0,
                              spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
             if link >= 0:
                 group = CUP if is_cup else TRAY if link == self.tray_link else ARM
@@ -253,7 +254,7 @@ class Plant:
 
     def _check_friction_set(self) -> None:
         for link in range(-1, self.client.getNumJoints(self.robot_id)):
-            want = self.scenario.cups.mu if link in self.cups.links else 1.0
+            want = self.true_cups.mu if link in self.cups.links else 1.0
             info = self.client.getDynamicsInfo(self.robot_id, link)
             if info[1] != want:
                 raise RuntimeError(f"PyBullet kept lateral friction {info[1]} on link {link}, not {want}")
@@ -447,7 +448,8 @@ def world_scenario(known: Scenario, truth_seed: int | None = None, cup_mass_kg: 
     (None: ``known``'s own [truth]) and the cups' true mass (None: ``known``'s). The same draw as
     ``Scenario.with_random_truth``, without its 20 ms of validation: the changes lie in ranges that
     ``waiter_env.env.randomization`` validated once."""
-    truth = known.truth if truth_seed is None else TruthSpec.random(truth_seed, known.urdf.read_text())
+    truth = known.truth if truth_seed is None else dataclasses.replace(
+        TruthSpec.random(truth_seed, known.urdf.read_text()), **known.truth.cup_fields())
     cups_spec = known.cups if cup_mass_kg is None else dataclasses.replace(known.cups, mass_kg=float(cup_mass_kg))
     return dataclasses.replace(known, truth=truth, cups=cups_spec)
 

@@ -208,6 +208,21 @@ class RobotModel:
         other.friction = JointFriction(pi[n:n + N_JOINTS].copy(), pi[n + N_JOINTS:].copy())
         return other
 
+    def with_cup_points(self, points_m) -> "RobotModel":
+        """A copy whose cup points (``cup_frames``) are ``points_m`` (k, 3) in E instead: the
+        points where ``cup_specific_forces`` is evaluated (the robust plan's worlds)."""
+        other = RobotModel.__new__(RobotModel)
+        other.__dict__.update(self.__dict__)
+        other.model = self.model.copy()
+        tray = other.model.frames[self.tray_frame]
+        other.cup_frames = [
+            other.model.addFrame(pin.Frame(f"cup_point_{i + 1}", tray.parentJoint,
+                                           tray.placement * pin.SE3(np.eye(3), np.asarray(p, float)),
+                                           pin.FrameType.OP_FRAME))
+            for i, p in enumerate(np.atleast_2d(points_m))]
+        other.data = other.model.createData()
+        return other
+
     def cup_specific_forces(self, q, qd, qdd) -> np.ndarray:
         """Specific force a - g of each cup point in E, (n_cups, 3) m/s^2 (eq. 19).
 

@@ -49,6 +49,7 @@ PAYLOAD_KG = (0.3, 0.8)
 PLAUSIBLE = {"mass_factors": 10.0, "inertia_factors": 10.0, "viscous_factors": 100.0, "coulomb_factors": 100.0,
              "payload_mass_kg": 100.0, "payload_inertia_kg_m2": 100.0, "payload_com_m": 1.0}
 TRAY_SIZE_M = (0.34, 0.28, 0.01)  # the payload's shape for its inertia: a plate under the tray
+CUP_TRUTH_KEYS = ("mu", "cup_mass_factor", "cup_offsets_m", "com_height_factor")
 
 
 class TruthError(ScenarioError):
@@ -75,6 +76,16 @@ class TruthSpec:
         payload_com_m: (3,) its centre of mass in the tray frame E, m.
         payload_inertia_kg_m2: (3,) its principal inertias about its centre of mass (axes of E).
         note: where the numbers come from.
+
+    The cups' truth (``Scenario.true_cups``; the methods know only ``[uncertainty]``'s ranges):
+
+    Attributes:
+        mu: the cups' true friction coefficient (None: ``cups.mu``).
+        cup_mass_factor: true cup mass / ``cups.mass_kg``.
+        cup_offsets_m: (n_cups, 2) each cup's true point minus its nominal one, in E's x and y, m
+            (None: at the nominal points).
+        com_height_factor: true centre-of-mass height above the base / nominal (the cup's shape
+            is the nominal one: it is filled higher or lower).
     """
 
     mass_factors: np.ndarray = field(default_factory=lambda: np.ones(N), metadata=_spec((N,)))
@@ -86,13 +97,32 @@ class TruthSpec:
     payload_com_m: np.ndarray = field(default_factory=lambda: np.zeros(3), metadata=_spec((3,)))
     payload_inertia_kg_m2: np.ndarray = field(default_factory=lambda: np.zeros(3), metadata=_spec((3,)))
     note: str = field(default="", metadata=_spec("str"))
+    mu: float | None = field(default=None, metadata=_spec(()))
+    cup_mass_factor: float = field(default=1.0, metadata=_spec(()))
+    cup_offsets_m: np.ndarray | None = field(default=None, metadata=_spec((None, 2)))
+    com_height_factor: float = field(default=1.0, metadata=_spec(()))
 
     @property
     def is_nominal(self) -> bool:
-        """The plant is the nominal model (no deviation at all)."""
-        return (np.all(self.mass_factors == 1) and not np.any(self.com_offset_m)
-                and np.all(self.inertia_factors == 1) and np.all(self.viscous_factors == 1)
-                and np.all(self.coulomb_factors == 1) and self.payload_mass_kg == 0)
+        """The plant is the nominal world: the nominal robot and the cups as the scenario says."""
+        return self.robot_is_nominal and self.cups_are_nominal
+
+    @property
+    def robot_is_nominal(self) -> bool:
+        """The plant's robot is the nominal model (no deviation at all)."""
+        return bool(np.all(self.mass_factors == 1) and not np.any(self.com_offset_m)
+                    and np.all(self.inertia_factors == 1) and np.all(self.viscous_factors == 1)
+                    and np.all(self.coulomb_factors == 1) and self.payload_mass_kg == 0)
+
+    @property
+    def cups_are_nominal(self) -> bool:
+        """The cups are as ``[cups]`` says: no true mu, mass, placement or fill of their own."""
+        return (self.mu is None and self.cup_mass_factor == 1 and self.com_height_factor == 1
+                and (self.cup_offsets_m is None or not np.any(self.cup_offsets_m)))
+
+    def cup_fields(self) -> dict:
+        """The cups' truth as ``[truth]`` keys (the ones set), to carry over to another robot truth."""
+        return {k: getattr(self, k) for k in CUP_TRUTH_KEYS if getattr(self, k) is not None}
 
     @classmethod
     def random(cls, seed: int, urdf_text: str | None = None) -> "TruthSpec":
@@ -123,7 +153,9 @@ class TruthSpec:
                    note=f"TruthSpec.random(seed={seed}): waiter_env/robot/truth.py's documented ranges")
 
     def to_dict(self) -> dict:
-        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
+        """The spec as ``[truth]`` keys (the ones left unset are left out)."""
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()
+                if v is not None}
 
     def friction(self, nominal: JointFriction) -> JointFriction:
         """The plant's joint friction: the nominal friction times the truth's factors."""
