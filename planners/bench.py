@@ -726,6 +726,28 @@ COLUMNS = (("method", "method", "{}"), ("episodes", "episodes", "{}"), ("success
            ("max_stick_ratio", "max stick ratio (full mu)", "{:.3f}"))
 
 
+KNEW = {  # what each method is told, beside what the env observes (docs/env.md)
+    "planner": "the known scenario's nominal cups (mu, points, mass, fill), open loop",
+    "planner-robust": "the known scenario and its [uncertainty] ranges, open loop",
+    "oracle": "the cups' true mu, points, mass and fill, open loop",
+    "toppra": "the known scenario at the low end of its mu range, open loop",
+    "rl": "what the env observes (path and joint state, each cup's offset on the tray)",
+    "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu",
+    "naive": "the nominal scenario, open loop",
+}
+FAMILY_KNOWN = {"paper": "the paper's scenario as it is (the plant runs its [truth] robot)",
+                "randomized": "the draw's mu and cup points exactly, not its robot or cup mass",
+                "uncertain": "the nominal scenario and its ranges; the cups' truth and the robot are hidden"}
+
+
+def _knowledge(config: BenchConfig) -> list[str]:
+    """The markdown lines saying what each family's methods knew and what each method was told."""
+    lines = ["", "What the methods knew. No method is told the true robot."]
+    lines += [f"- family `{f}`: {FAMILY_KNOWN[f]}" for f in config.families]
+    lines += [f"- `{m}`: {KNEW[m]}" for m in config.methods]
+    return lines
+
+
 def _table(rows: list) -> str:
     head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
     sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
@@ -740,6 +762,7 @@ def markdown(rows, family_rows, config: BenchConfig, meta: dict) -> str:
              "", "All scenarios:", "", _table(rows)]
     for f in config.families:
         parts += ["", f"Family `{f}`:", "", _table([r for r in family_rows if r["family"] == f])]
+    parts += _knowledge(config)
     parts += ["", "t_e: time to rest at s = 1 (successful episodes only). "
                   + ("" if meta["naive_duration_s"] is None else
                      f"Naive motion: {meta['naive_duration_s']:.2f} s smooth cruise. ")
@@ -780,7 +803,7 @@ def plot_bench(family_rows: list, path: Path) -> None:
     families = list(dict.fromkeys(r["family"] for r in family_rows))
     panels = (("success_rate", "success rate"), ("t_e_mean_s", "mean t_e (s)"),
               ("max_slip_mm", "max cup slip (mm)"), ("energy_mean_nm2s", "mean ∫τ² dt (N²m²s)"))
-    fig = new_figure((14, 3.8), constrained=False)
+    fig = new_figure((14, 4.3), constrained=False)
     axes = fig.subplots(1, len(panels))
     width = 0.8 / len(families)
     x = np.arange(len(methods))
@@ -788,7 +811,7 @@ def plot_bench(family_rows: list, path: Path) -> None:
         for i, fam in enumerate(families):
             vals = [next(r[key] for r in family_rows if r["method"] == m and r["family"] == fam) for m in methods]
             ax.bar(x + (i - (len(families) - 1) / 2) * width, np.nan_to_num(vals, nan=0.0), width, label=fam)
-        ax.set_xticks(x, methods)
+        ax.set_xticks(x, methods, rotation=30, ha="right", fontsize=8)
         ax.set_title(label)
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].legend(fontsize=8)

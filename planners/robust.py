@@ -122,8 +122,6 @@ def plan_robust(scenario: Scenario, model: RobotModel | None, options, on_solved
     ff_model = planning_model(scenario, base, options)  # tau_ff: the nominal cups
     heavy_model = planning_model(worst, base, options)  # eq. (29) with the heaviest cups
     cones = robust_cones(scenario)
-    baseline = _worst_case_baseline(scenario, worst, heavy_model, options, plan_level_tray, BaselineError)
-
     nominal = WaiterOcp(scenario, ff_model, options, transcriptions)
     nominal.check_start()
     ocp = WaiterOcp(scenario, heavy_model.with_cup_points(cones.points_m), options, transcriptions,
@@ -133,6 +131,7 @@ def plan_robust(scenario: Scenario, model: RobotModel | None, options, on_solved
     except PlanningError as exc:
         raise PlanningError(f"{exc} in a world of the uncertainty ranges ({_start_binding(exc, scenario, cones)})") \
             from None
+    baseline = _worst_case_baseline(scenario, worst, heavy_model, options, plan_level_tray, BaselineError)
     nominal.deadline = ocp.deadline = deadline
     nominal_reports, _ = solve_with_refinement(nominal, nominal.initial_guess(baseline))
     reports, check = solve_with_refinement(ocp, nominal.last["w"])  # from the nominal optimum
@@ -170,9 +169,9 @@ def _worst_case_baseline(scenario, worst, heavy_model, options, plan_level_tray,
         raise PlanningError(f"{violation.message()}, with the heaviest cups of "
                             f"{scenario.uncertainty.describe('cup_mass_factor', scenario.cups.mu)}") from None
     if baseline.t_e > options.t_e_bounds_s[1]:
-        raise PlanningError(f"{scenario.uncertainty.describe('mu', scenario.cups.mu)}: even the level tray needs "
-                            f"t_e = {baseline.t_e:.1f} s at the lowest mu, above the OCP's bound of "
-                            f"{options.t_e_bounds_s[1]:g} s")
+        raise PlanningError(f"{scenario.uncertainty.describe('mu', scenario.cups.mu)}: TOPP-RA's level tray, the "
+                            f"OCP's first guess, needs t_e = {baseline.t_e:.1f} s at the lowest mu, above the OCP's "
+                            f"bound of {options.t_e_bounds_s[1]:g} s")
     return baseline
 
 

@@ -1,6 +1,7 @@
 """The planner-vs-RL benchmark: a tiny run on the paper's scenario, the randomized variants, the
 naive motion, bad input."""
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -8,7 +9,8 @@ from test_cli_errors import error_line, waiter
 
 import planners.bench as bench
 from planners.bench import (METHODS, BenchConfig, BenchError, Variant, draw_variants,
-                            one_math_thread, run_bench, run_episode_spec, smooth_cruise, variant_scenarios)
+                            one_math_thread, oracle_scenario, run_bench, run_episode_spec, smooth_cruise,
+                            variant_scenarios)
 from waiter_env.checks import SLIP_LIMIT_M
 from planners.toppra_baseline import LevelTrayPath, level_tray_trajectory
 
@@ -184,3 +186,38 @@ def test_one_math_thread_pins_and_restores_the_blas_threads():
         libs = bench._openblas_libraries()
         assert len(libs) == len(before) >= 2 and all(get() == 1 for _, get in libs)
     assert [get() for _, get in bench._openblas_libraries()] == before
+
+
+def test_uncertain_worlds_are_hidden_from_every_method_but_the_oracle(scenario):
+    config = BenchConfig(episodes=6, families=("randomized", "uncertain"), seed=3)
+    variants = draw_variants(config, scenario)
+    assert variants == draw_variants(config, scenario)
+    # the randomized draws are the ones they were before the uncertain family existed
+    assert [v for v in variants if v.family == "randomized"] == draw_variants(
+        BenchConfig(episodes=6, families=("randomized",), seed=3), scenario)
+    u = scenario.uncertainty
+    for v in (v for v in variants if v.family == "uncertain"):
+        assert u.mu_range(0.34)[0] <= v.true_mu <= u.mu_range(0.34)[1] and v.mu_factor == 1.0
+        assert np.all(np.abs(v.cup_shift_m) <= u.position_box_m) and 0.7 <= v.payload_factor <= 1.3
+        known, true = variant_scenarios(scenario, v)
+        assert known.to_dict() == scenario.to_dict()  # the nominal scenario and its ranges, nothing else
+        cups = true.true_cups()
+        assert cups.mu == v.true_mu and cups.mass_kg == pytest.approx(0.15 * v.payload_factor)
+        assert np.allclose(cups.positions_m[:, :2] - np.asarray(scenario.cups.positions_m)[:, :2], v.cup_shift_m)
+        told = oracle_scenario(known, true)
+        assert told.cups.mu == v.true_mu and np.allclose(told.cups.positions_m, cups.positions_m)
+        assert told.uncertainty.is_empty and told.truth.to_dict() == scenario.truth.to_dict()
+
+
+def test_uncertain_bench_rows_and_what_each_method_knew(tmp_path):
+    methods = ("planner", "planner-robust", "oracle", "toppra")
+    report = run_bench(BenchConfig(episodes=2, families=("uncertain",), methods=methods, progress=False), tmp_path)
+    rows = {r["method"]: r for r in report.rows}
+    assert rows["planner-robust"]["success_rate"] == 1.0 and rows["oracle"]["success_rate"] == 1.0
+    assert rows["planner-robust"]["t_e_mean_s"] <= 1.10 * rows["oracle"]["t_e_mean_s"]
+    assert rows["planner-robust"]["max_slip_mm"] < 1.0
+    md = (tmp_path / "bench.md").read_text()
+    assert "What the methods knew" in md and "`planner-robust`: the known scenario and its [uncertainty]" in md
+    truth = json.loads((tmp_path / "variants" / "uncertain_000_truth.json").read_text())
+    drawn = json.loads((tmp_path / "bench.json").read_text())["variants"][0]
+    assert truth["cups"]["mu"] == drawn["true_mu"] and np.allclose(truth["cups"]["offsets_m"], drawn["cup_shift_m"])

@@ -87,6 +87,20 @@ def test_no_planner_or_controller_reads_the_truth():
     assert offenders == []
 
 
+def test_no_method_reads_the_cups_truth():
+    """Static guard: the cups' true world (``true_cups``, ``with_cup_truth``) is read by the
+    plant, the scenario that carries it and the bench that builds the worlds and tells the oracle."""
+    pattern = re.compile(r"true_cups\(|with_cup_truth\(")
+    allowed = {"waiter_env/scenario.py", "waiter_env/plant/simulation.py", "planners/bench.py"}
+    offenders = []
+    for package in ("waiter_env", "planners", "hil"):
+        for path in (ROOT / package).rglob("*.py"):
+            rel = path.relative_to(ROOT).as_posix()
+            if rel not in allowed and pattern.search(path.read_text()):
+                offenders.append(rel)
+    assert offenders == []
+
+
 def test_plant_urdf_is_the_robot_the_plant_simulates(scenario, tmp_path):
     """plant.urdf loads in Pinocchio with the truth's masses and the payload, no cups, and is the
     model ``true_robot_model`` judges with (tests/test_model.py holds it equal to PyBullet's)."""
