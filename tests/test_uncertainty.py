@@ -64,6 +64,8 @@ def test_uncertain_draws_stay_in_their_ranges(scenario):
     ({"cup_position_m": 0.08}, ["uncertainty.cup_position_m = 0.08 m moves a cup off the tray"]),
     ({"cup_position_m": 0.03}, ["uncertainty.cup_position_m = 0.03 m can make cups", "overlap"]),
     ({"mu": [0.3]}, ["uncertainty.mu must be shape (2,)"]),
+    ({"mu": [0.26, 1e300]}, ["uncertainty.mu = [0.26, 1e+300]", "high end must be <= 10"]),
+    ({"cup_mass_factor": [0.0, 1.3]}, ["uncertainty.cup_mass_factor = [0, 1.3]", "must be > 0"]),
     ({"spread": 0.1}, ["unknown key uncertainty.spread"]),
 ], ids=lambda v: next(iter(v)) if isinstance(v, dict) else None)
 def test_a_malformed_range_is_one_line(tmp_path, capfd, values, fragments):
@@ -77,6 +79,8 @@ def test_a_malformed_range_is_one_line(tmp_path, capfd, values, fragments):
     ({"cup_mass_factor": -1.0}, ["truth.cup_mass_factor must be in (0, 100], got -1"]),
     ({"com_height_factor": 2.5}, ["truth.com_height_factor = 2.5", "outside a cup 0.04 m high"]),
     ({"cup_offsets_m": [[0.0, 0.0]]}, ["truth.cup_offsets_m must be one [dx, dy] per cup", "got shape (1, 2)"]),
+    ({"cup_offsets_m": [[0.0, 0.0, 0.0]] * 4}, ["truth.cup_offsets_m must be shape (n, 2)"]),
+    ({"mu": float("nan")}, ["truth.mu holds a non-finite number"]),
     ({"cup_offsets_m": [[0.0, 0.0], [0.0, 0.0], [0.2, 0.0], [0.0, 0.0]]}, ["truth.cup_offsets_m[2] puts cup 3 at",
                                                                          "leaves the tray"]),
     ({"cup_offsets_m": [[0.0, 0.04], [0.0, -0.04], [0.0, 0.0], [0.0, 0.0]]},

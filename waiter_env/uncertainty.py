@@ -29,6 +29,8 @@ import numpy as np
 from .errors import ScenarioError
 
 RANGE_KEYS = ("mu", "cup_mass_factor", "com_height_factor")
+# the largest high end a range may have: [truth]'s own bounds (a larger one is a typo or a unit slip)
+HIGHEST = {"mu": 10.0, "cup_mass_factor": 100.0, "com_height_factor": 100.0}
 
 
 def _spec(shape, doc: str = ""):
@@ -103,6 +105,8 @@ class UncertaintySpec:
                 raise ScenarioError(f"{where}: its low end must be > 0, got {low:g}")
             if low > high:
                 raise ScenarioError(f"{where}: its low end {low:g} is above its high end {high:g}")
+            if high > HIGHEST[key]:
+                raise ScenarioError(f"{where}: its high end must be <= {HIGHEST[key]:g}, got {high:g}")
             if not low <= nominal <= high:
                 what = f"cups.mu = {nominal:g}" if key == "mu" else "the nominal factor 1"
                 raise ScenarioError(f"{where}: the nominal value ({what}) lies outside the range")
