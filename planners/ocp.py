@@ -30,29 +30,22 @@ import numpy as np
 from tqdm import tqdm
 
 from waiter_env.control import with_cup_payload
-from waiter_env.errors import UnreachableError, WaiterError
+from waiter_env.errors import UnreachableError
 from waiter_env.robot.model import N_LINK_PARAMS, RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, dense_grid, joint_trajectory, sample_chain
 
+from .errors import PlanningError, PlanningTimeout
 from .ocp_check import check_trajectory, node_times
 from .ocp_feasibility import holding_violation
 from .ocp_interrupt import interruptible
 from .ocp_nlp import U_DIM, X_DIM, NodeModel, TranscriptionCache
+from .robust import (nominal_cones, range_costs, robust_cones, robust_meta, start_binding,
+                     worst_case, worst_case_baseline)
 from .symbolic import Load, SymbolicPath, SymbolicRobot, joint_motion, level_joint_motion
 from .toppra_baseline import BaselineError, LevelTrayPath, LevelTrayPlan, plan_level_tray
 
 G_CONE_SCALE = 9.81  # m/s^2, scales the friction-cone rows to O(1)
-
-
-class PlanningError(WaiterError):
-    """The OCP could not be solved: infeasible limits, an unreachable path or an IPOPT failure."""
-
-
-class PlanningTimeout(PlanningError):
-    """Planning ran out of its wall-time budget (``OcpOptions.max_wall_s``): a failed check, exit 1."""
-
-    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -147,7 +140,6 @@ class WaiterOcp:
 
     def __init__(self, scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
                  transcriptions: TranscriptionCache | None = None, cones=None, ff_model: RobotModel | None = None):
-        from .robust import nominal_cones
 
         t0 = time.perf_counter()
         self.scenario = scenario
@@ -356,6 +348,18 @@ class WaiterOcp:
                     f"the {family.replace('_', ' ')} of joint {joint} is {abs(values[i]):.3f} x its 90 % limit"
                 raise PlanningError(f"infeasible limits: at the start pose (at rest, tray level) {what}")
 
+    def multipliers_from(self, other: "WaiterOcp") -> tuple[np.ndarray, np.ndarray]:
+        """(lam_x, lam_g) for this OCP from ``other``'s last solution, whose cones are one per cup:
+        each cup's cone multiplier spread evenly over this OCP's cones of that cup (the robust
+        plan's warm start from the nominal optimum: about half the iterations of a cold start)."""
+        n, nd, rows = self.n, self.nlp.n_defects, other.nlp.n_rows
+        lam = other.last["lam_g"]
+        nodes = lam[nd:nd + rows * (n + 1)].reshape(n + 1, rows)
+        first = self.node_rows["non_slip"].start
+        counts = np.bincount(self.cones.cups)
+        spread = np.concatenate([nodes[:, :first], nodes[:, first + self.cones.cups] / counts[self.cones.cups]], axis=1)
+        return other.last["lam_x"], np.concatenate([lam[:nd], spread.ravel(), lam[nd + rows * (n + 1):]])
+
     def unpack(self, w: np.ndarray):
         """t_nodes (n+1,), x_nodes (n+1, 12), u (n, 4) from a decision vector."""
         T, X, U = self.nlp.unpack(w)
@@ -434,9 +438,11 @@ def _ratio_overshoot(ratios: dict, family: str, tolerance: float) -> np.ndarray:
     return np.where(r > 1.0 + tolerance / 4, 1.0 / r, 1.0)
 
 
-def solve_with_refinement(ocp: WaiterOcp, w0: np.ndarray, mu: float | None = None) -> tuple[list[SolveReport], dict]:
-    """Cold solve, then tighten node bounds wherever the dense grid overshoots, re-solving warm."""
-    reports = [ocp.solve(mu, w0, desc="IPOPT")]
+def solve_with_refinement(ocp: WaiterOcp, w0: np.ndarray, mu: float | None = None,
+                          lam=None) -> tuple[list[SolveReport], dict]:
+    """Solve (cold, or warm from the multipliers ``lam``), then tighten node bounds wherever the dense
+    grid overshoots, re-solving warm."""
+    reports = [ocp.solve(mu, w0, lam, desc="IPOPT")]
     _raise_unless_success(reports[-1], ocp)
     check = check_dense(ocp)
     for k in range(ocp.options.refinements):
@@ -455,7 +461,8 @@ def check_dense(ocp: WaiterOcp) -> dict:
     """The dense-grid check of the last solution (see ``ocp_check.check_trajectory``)."""
     t, q, qd, qdd, x, nodes = ocp.dense_motion()
     return check_trajectory(ocp.scenario, ocp.model, t, q, qd, qdd, x, nodes[2],
-                            mu=ocp.contact_coefficients(ocp.last["mu"]), figures=ocp.options.tilt)
+                            mu=ocp.contact_coefficients(ocp.last["mu"]), figures=ocp.options.tilt,
+                            figure_model=ocp.ff_model)
 
 
 def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
@@ -487,7 +494,6 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
     """
     options = options or OcpOptions()
     if robust:
-        from .robust import plan_robust
         try:
             return plan_robust(scenario, model, options, on_solved, transcriptions)
         except UnreachableError as exc:
@@ -535,6 +541,54 @@ def compile_ocp(scenario: Scenario, model: RobotModel | None = None, options: Oc
     compile cache (``ocp_nlp.jit_cache_dir``), where the next process that plans it finds it."""
     options = options or OcpOptions()
     return WaiterOcp(scenario, planning_model(scenario, model, options), options, transcriptions)
+
+
+def plan_robust(scenario: Scenario, model: RobotModel | None, options: OcpOptions, on_solved=None,
+                transcriptions: TranscriptionCache | None = None) -> Trajectory:
+    """``plan(..., robust=True)`` (``planners.robust``): the nominal OCP, then the one whose cones sit
+    at every corner world and whose torques carry the heaviest cups, started at the nominal optimum."""
+    u = scenario.uncertainty
+    if u.is_empty:
+        raise PlanningError(f"{scenario.source}: a robust plan needs an [uncertainty] section (ranges of mu, "
+                            f"cup_mass_factor, cup_position_m, com_height_factor); this scenario has none")
+    t_start = time.perf_counter()
+    deadline = None if options.max_wall_s is None else t_start + options.max_wall_s
+    base = model or scenario.robot_model()
+    worst = worst_case(scenario)
+    ff_model = planning_model(scenario, base, options)  # tau_ff: the nominal cups
+    heavy_model = planning_model(worst, base, options)  # eq. (29) with the heaviest cups
+    cones = robust_cones(scenario)
+    nominal = WaiterOcp(scenario, ff_model, options, transcriptions)
+    nominal.check_start()
+    ocp = WaiterOcp(scenario, heavy_model.with_cup_points(cones.points_m), options, transcriptions,
+                    cones=cones, ff_model=ff_model)
+    try:
+        ocp.check_start()
+    except PlanningError as exc:
+        raise PlanningError(f"{exc} in a world of the uncertainty ranges ({start_binding(exc, scenario, cones)})") \
+            from None
+    baseline = worst_case_baseline(scenario, worst, heavy_model, options.t_e_bounds_s[1])
+    nominal.deadline = ocp.deadline = deadline
+    nominal_reports, _ = solve_with_refinement(nominal, nominal.initial_guess(baseline))
+    reports, check = solve_with_refinement(ocp, nominal.last["w"], lam=ocp.multipliers_from(nominal))
+    traj = ocp.trajectory({})
+    if on_solved is not None:
+        on_solved(traj)
+    costs = range_costs(ocp, scenario)
+    level = level_check(worst, heavy_model, options, baseline, deadline)
+    meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start,
+                     baseline_world=(worst, heavy_model))
+    meta["level_tray"]["planned_for"] = "the worst case: lowest mu, heaviest cups"
+    meta["cup_payload"] = options.cup_payload
+    meta["robust"] = robust_meta(scenario, cones, check, reports[-1].t_e, nominal_reports[-1].t_e, costs,
+                                 options.tip)
+    meta["robust"]["nominal_solves"] = [{"status": r.status, "iterations": r.iterations, "wall_s": r.wall_s}
+                                        for r in nominal_reports]
+    meta["constraint_ratio"]["non_slip_per_cup"] = meta["robust"]["non_slip_per_cup"]
+    meta["cup_binding"] = meta["robust"]["cup_binding"]
+    meta["cup_cone_coefficient"] = meta["robust"]["cup_cone_coefficient"]
+    traj.meta = meta
+    return traj.bind(scenario)
 
 
 def level_check(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,

@@ -40,7 +40,7 @@ def cup_motion(model: RobotModel, q, qd, qdd):
 
 
 def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u, mu: float | None = None,
-                     figures: bool = True) -> dict:
+                     figures: bool = True, figure_model: RobotModel | None = None) -> dict:
     """Constraint ratios and figures of merit of a motion sampled on the dense grid t (m,).
 
     Args:
@@ -49,6 +49,8 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
             (n_cups,) (default: the scenario's min(mu, r / h_com), slip and tip in one cone).
         figures: also the tray's tilt and the cups' speeds and accelerations (a third of the time);
             without them only the ratios, ``max_ratio``, ``active_fraction`` and ``series``.
+        figure_model: the model whose cup points the figures are taken at (default ``model``; the
+            robust plan checks its cones at 32 corner points and reports the 4 cups' figures).
     """
     lim, margin = scenario.limits, scenario.limits.margin
     mu = scenario.cups.contact_coefficients() if mu is None else np.asarray(mu, float)
@@ -77,7 +79,7 @@ def check_trajectory(scenario: Scenario, model: RobotModel, t, q, qd, qdd, x, u,
            "active_fraction": float(_time_fraction(t, active)),
            "series": {"t": t, "tau": tau, "forces": forces, "r_cup": r_cup}}
     if figures:
-        speed, accel, tilt = cup_motion(model, q, qd, qdd)
+        speed, accel, tilt = cup_motion(figure_model or model, q, qd, qdd)
         out.update({"tilt_max_deg": float(np.degrees(tilt.max())),
                     "tilt_end_deg": [float(np.degrees(tilt[0])), float(np.degrees(tilt[-1]))],
                     "cup_v_max_m_s": float(speed.max()), "cup_a_max_m_s2": float(accel.max())})

@@ -16,15 +16,17 @@ difference to first order (``range_costs``), the largest of which ``binds``.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from waiter_env.robot.model import N_JOINTS, N_LINK_PARAMS, RobotModel
 from waiter_env.scenario import Scenario
-from waiter_env.trajectory import Trajectory
 from waiter_env.uncertainty import box_corners
+
+from .errors import PlanningError
+from .ocp_feasibility import holding_violation
+from .toppra_baseline import BaselineError, plan_level_tray
 
 RANGES = ("mu", "cup_position_m", "com_height_factor", "cup_mass_factor")
 
@@ -104,78 +106,25 @@ def worst_case(scenario: Scenario) -> Scenario:
     return heavy if low == heavy.cups.mu else heavy.replace(cups__mu=low)
 
 
-def plan_robust(scenario: Scenario, model: RobotModel | None, options, on_solved=None,
-                transcriptions=None) -> Trajectory:
-    """``plan(..., robust=True)``: see the module docstring and ``planners.ocp.plan``."""
-    from .ocp import (PlanningError, WaiterOcp, level_check, plan_meta, planning_model,
-                      solve_with_refinement)
-    from .toppra_baseline import BaselineError, plan_level_tray
-
-    u = scenario.uncertainty
-    if u.is_empty:
-        raise PlanningError(f"{scenario.source}: a robust plan needs an [uncertainty] section (ranges of mu, "
-                            f"cup_mass_factor, cup_position_m, com_height_factor); this scenario has none")
-    t_start = time.perf_counter()
-    deadline = None if options.max_wall_s is None else t_start + options.max_wall_s
-    base = model or scenario.robot_model()
-    worst = worst_case(scenario)
-    ff_model = planning_model(scenario, base, options)  # tau_ff: the nominal cups
-    heavy_model = planning_model(worst, base, options)  # eq. (29) with the heaviest cups
-    cones = robust_cones(scenario)
-    nominal = WaiterOcp(scenario, ff_model, options, transcriptions)
-    nominal.check_start()
-    ocp = WaiterOcp(scenario, heavy_model.with_cup_points(cones.points_m), options, transcriptions,
-                    cones=cones, ff_model=ff_model)
-    try:
-        ocp.check_start()
-    except PlanningError as exc:
-        raise PlanningError(f"{exc} in a world of the uncertainty ranges ({_start_binding(exc, scenario, cones)})") \
-            from None
-    baseline = _worst_case_baseline(scenario, worst, heavy_model, options, plan_level_tray, BaselineError)
-    nominal.deadline = ocp.deadline = deadline
-    nominal_reports, _ = solve_with_refinement(nominal, nominal.initial_guess(baseline))
-    reports, check = solve_with_refinement(ocp, nominal.last["w"])  # from the nominal optimum
-    traj = ocp.trajectory({})
-    if on_solved is not None:
-        on_solved(traj)
-    costs = range_costs(ocp, scenario)
-    level = level_check(worst, heavy_model, options, baseline, deadline)
-    meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start,
-                     baseline_world=(worst, heavy_model))
-    meta["level_tray"]["planned_for"] = "the worst case: lowest mu, heaviest cups"
-    meta["cup_payload"] = options.cup_payload
-    meta["robust"] = robust_meta(scenario, cones, check, reports[-1].t_e, nominal_reports[-1].t_e, costs)
-    per_cup = meta["robust"]["non_slip_per_cup"]
-    meta["constraint_ratio"]["non_slip_per_cup"] = per_cup
-    meta["cup_binding"] = ["tip" if t < m else "slip" for t, m in
-                           zip(_per_cup(cones, cones.tip_ratio, np.min), _per_cup(cones, cones.mu, np.min))]
-    meta["cup_cone_coefficient"] = _per_cup(cones, ocp.contact_coefficients(scenario.cups.mu), np.min)
-    traj.meta = meta
-    return traj.bind(scenario)
-
-
-def _worst_case_baseline(scenario, worst, heavy_model, options, plan_level_tray, baseline_error):
+def worst_case_baseline(scenario: Scenario, worst: Scenario, heavy_model: RobotModel, t_e_max_s: float):
     """TOPP-RA's level-tray motion in the worst case (the OCP's first guess), or a one-line refusal
     naming the range that leaves no motion at all."""
-    from .ocp import PlanningError
-    from .ocp_feasibility import holding_violation
-
     try:
         baseline = plan_level_tray(worst, heavy_model)
-    except baseline_error:
+    except BaselineError:
         violation = holding_violation(worst, heavy_model)
         if violation is None:
             return None
         raise PlanningError(f"{violation.message()}, with the heaviest cups of "
                             f"{scenario.uncertainty.describe('cup_mass_factor', scenario.cups.mu)}") from None
-    if baseline.t_e > options.t_e_bounds_s[1]:
+    if baseline.t_e > t_e_max_s:
         raise PlanningError(f"{scenario.uncertainty.describe('mu', scenario.cups.mu)}: TOPP-RA's level tray, the "
                             f"OCP's first guess, needs t_e = {baseline.t_e:.1f} s at the lowest mu, above the OCP's "
-                            f"bound of {options.t_e_bounds_s[1]:g} s")
+                            f"bound of {t_e_max_s:g} s")
     return baseline
 
 
-def _start_binding(exc, scenario: Scenario, cones: ConeSet) -> str:
+def start_binding(exc, scenario: Scenario, cones: ConeSet) -> str:
     """The range that makes the start pose infeasible, as the scenario writes it."""
     u, mu = scenario.uncertainty, scenario.cups.mu
     if "torque" in str(exc):
@@ -221,7 +170,7 @@ def range_costs(ocp, scenario: Scenario) -> dict:
 
 
 def robust_meta(scenario: Scenario, cones: ConeSet, check: dict, t_e: float, t_e_nominal: float,
-                costs: dict) -> dict:
+                costs: dict, tip: bool = True) -> dict:
     """plan.json's ``robust`` block."""
     u, mu = scenario.uncertainty, scenario.cups.mu
     ratios = np.asarray(check["constraint_ratio"]["non_slip_per_cup"], float)
@@ -234,7 +183,10 @@ def robust_meta(scenario: Scenario, cones: ConeSet, check: dict, t_e: float, t_e
             "non_slip_per_cup": _per_cup(cones, ratios, np.max),
             "non_slip_per_world": ratios.tolist(), "world_labels": list(cones.worlds),
             "tightest_world": cones.label(worst),
-            "torque_with_cup_mass_kg": heaviest_cups(scenario).cups.mass_kg}
+            "torque_with_cup_mass_kg": heaviest_cups(scenario).cups.mass_kg,
+            "cup_binding": ["tip" if t < m else "slip" for t, m in
+                            zip(_per_cup(cones, cones.tip_ratio, np.min), _per_cup(cones, cones.mu, np.min))],
+            "cup_cone_coefficient": _per_cup(cones, cones.coefficients(mu, tip), np.min)}
 
 
 def last_body(model: RobotModel) -> np.ndarray:
