@@ -8,6 +8,9 @@ Methods, all played in WaiterEnv's "jerk" mode on the same plant:
            (no ranges), it is the planner's plan;
   oracle   the planner told the cups' true world (mu, points, mass, fill; ``oracle_scenario``),
            on the nominal robot like every method: the reference for t_e;
+  mpc      the online re-planner (planners.mpc): the OCP re-solved from the measured state every
+           period, learning mu from the friction that held and the first slip, and the cup points
+           from the tray camera; it knows what the planner knows plus what the env observes;
   toppra   the TOPP-RA level-tray s(t) (planners.toppra_baseline) at the low end of the known
            mu range, replayed the same way (its s_ddot jumps: the env's jerk limit rounds them off);
   rl       the from-scratch RL policy (default: the shipped PPO, ``planners.rl.SHIPPED_POLICY``);
@@ -76,7 +79,7 @@ from waiter_env.robot.model import stick_ratios
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory
 
-METHODS = ("planner", "planner-robust", "oracle", "toppra", "rl", "rl-residual", "naive")
+METHODS = ("planner", "planner-robust", "oracle", "mpc", "toppra", "rl", "rl-residual", "naive")
 FAMILIES = ("paper", "randomized", "uncertain")
 DEFAULT_FAMILIES = ("paper", "randomized")
 
@@ -327,6 +330,7 @@ class Episode:
     max_stick_ratio: float = float("nan")  # the largest |f_t| / (mu f_n) against the full (true) mu
     friction_overrun: bool | None = None  # max_stick_ratio above 1 (checks.friction_overrun)
     checks: dict = field(default_factory=dict)  # waiter_env.checks.outcome_checks of the episode
+    replan: dict = field(default_factory=dict)  # an online re-planner's timing (MpcPolicy.replan_stats)
     wall_s: float = float("nan")  # wall time of the whole episode (planning included), s
 
 
@@ -448,6 +452,8 @@ class Methods:
 
         if method == "rl":
             return RLPolicy(env, self._rl_model), None
+        if method == "mpc":
+            return self._mpc_policy(known, env.control_dt_s), None
         if method == "rl-residual":
             from .rl import residual_policy
             traj = self._cached("toppra", known, self._toppra)
@@ -473,6 +479,15 @@ class Methods:
         if method == "toppra":
             return self._cached(method, lowest_mu(known), self._toppra)
         return self._cached(method, self.nominal, self._naive)
+
+    def _mpc_policy(self, known: Scenario, control_dt_s: float):
+        """One ``MpcPolicy`` per known scenario, kept: it starts afresh each episode, and its
+        compiled OCP serves them all."""
+        from .mpc import MpcPolicy
+        key = ("mpc", json.dumps(known.to_dict(), sort_keys=True, default=str), control_dt_s)
+        if key not in self._models:
+            self._models[key] = MpcPolicy(known, control_dt_s, transcriptions=self.transcriptions)
+        return self._models[key]
 
     def _plan(self, known: Scenario) -> Trajectory:
         from .ocp import plan
@@ -615,6 +630,8 @@ def run_episode_spec(config: BenchConfig, nominal: Scenario, v: Variant, method:
                                       true_mu=true.true_cups().mu)
                 traj = getattr(policy, "trajectory", None)
                 episode.planned_t_e_s = None if traj is None else traj.t_e
+                if hasattr(policy, "replan_stats"):
+                    episode.replan = policy.replan_stats()
         finally:
             env.close()
     episode.wall_s = time.perf_counter() - start
@@ -707,6 +724,7 @@ def aggregate(eps: list, method: str, family: str) -> dict:
     slips, ratios, energies, sticks = (finite([getattr(e, a) for e in eps])
                                        for a in ("max_slip_m", "max_ratio", "energy_nm2s", "max_stick_ratio"))
     overruns = [bool(e.friction_overrun) for e in eps if e.friction_overrun is not None]
+    replans = [e.replan for e in eps if e.replan]
     return {"method": method, "family": family, "episodes": len(eps),
             "success_rate": len(ok) / len(eps) if eps else float("nan"),
             "t_e_mean_s": float(np.mean(ok)) if ok else float("nan"),
@@ -715,7 +733,18 @@ def aggregate(eps: list, method: str, family: str) -> dict:
             "max_constraint_ratio": max(ratios) if ratios else float("nan"),
             "friction_overrun_rate": float(np.mean(overruns)) if overruns else float("nan"),
             "energy_mean_nm2s": float(np.mean(energies)) if energies else float("nan"),
-            "max_stick_ratio": max(sticks) if sticks else float("nan")}
+            "max_stick_ratio": max(sticks) if sticks else float("nan"), **_replan_columns(replans)}
+
+
+def _replan_columns(replans: list) -> dict:
+    """An online re-planner's timing over the episodes (NaN and 0 for the methods that plan once)."""
+    nan = float("nan")
+    return {"replan_period_s": replans[0]["period_s"] if replans else nan,
+            "replan_p50_s_median": float(np.median([r["solve_p50_s"] for r in replans])) if replans else nan,
+            "replan_p99_s_max": max(r["solve_p99_s"] for r in replans) if replans else nan,
+            "replan_max_s": max(r["solve_max_s"] for r in replans) if replans else nan,
+            "replans": sum(r["replans"] for r in replans), "replans_late": sum(r["late"] for r in replans),
+            "replans_failed": sum(r["failed"] for r in replans)}
 
 
 COLUMNS = (("method", "method", "{}"), ("episodes", "episodes", "{}"), ("success_rate", "success", "{:.0%}"),
@@ -731,6 +760,7 @@ KNEW = {  # what each method is told, beside what the env observes (docs/env.md)
     "planner-robust": "the known scenario and its [uncertainty] ranges, open loop",
     "oracle": "the cups' true mu, points, mass and fill, open loop",
     "toppra": "the known scenario at the low end of its mu range, open loop",
+    "mpc": "the known scenario and its ranges, then what the env observes: it re-plans from the measured state",
     "rl": "what the env observes (path and joint state, each cup's offset on the tray)",
     "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu",
     "naive": "the nominal scenario, open loop",
@@ -763,6 +793,10 @@ def markdown(rows, family_rows, config: BenchConfig, meta: dict) -> str:
     for f in config.families:
         parts += ["", f"Family `{f}`:", "", _table([r for r in family_rows if r["family"] == f])]
     parts += _knowledge(config)
+    parts += [f"\n`{r['method']}` re-planned every {1e3 * r['replan_period_s']:.0f} ms: {r['replans']} re-plans, "
+              f"solve time median p50 {1e3 * r['replan_p50_s_median']:.0f} ms, worst episode's p99 "
+              f"{1e3 * r['replan_p99_s_max']:.0f} ms, max {1e3 * r['replan_max_s']:.0f} ms; {r['replans_late']} late, "
+              f"{r['replans_failed']} failed." for r in rows if r["replans"]]
     parts += ["", "t_e: time to rest at s = 1 (successful episodes only). "
                   + ("" if meta["naive_duration_s"] is None else
                      f"Naive motion: {meta['naive_duration_s']:.2f} s smooth cruise. ")

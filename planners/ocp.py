@@ -61,6 +61,7 @@ class OcpOptions:
     compile: bool = True  # per-node functions as compiled C (needs cc; else CasADi's VM)
     barrier_tol_factor: float = 100.0  # IPOPT: leave each barrier subproblem earlier (fewer iterations)
     max_iter: int = 500
+    warm_max_iter: int | None = None  # a warm re-solve's own cap (None: max_iter), e.g. an online re-plan's budget
     mu_init: float = 1e-2  # IPOPT's initial barrier parameter for a cold solve
     tol: float = 1e-6
     refinements: int = 4  # warm re-solves that tighten families which overshoot between nodes
@@ -170,6 +171,8 @@ class WaiterOcp:
                              compile_nodes=self.options.compile)
         self._solvers = {}
         self.deadline = None  # time.perf_counter() by which every solve must end (plan() sets it)
+        self.start_state = None  # (12,) the chain state at node 0 (None: at rest, tray level, s = 0)
+        self.funnel_nodes = 0  # with a start_state: its rows' excess over their limits fades out over these nodes
         self.tighten = self._no_tightening()
         self.last = None
         self.build_s = time.perf_counter() - t0
@@ -221,7 +224,8 @@ class WaiterOcp:
             del self._solvers[key]  # IPOPT takes its wall-time limit when the solver is built (~10 ms)
         if key not in self._solvers:
             progress = _Progress(self.nlp.n_w, self.nlp.n_g, self.n_params)
-            ipopt = {"print_level": 0, "max_iter": self.options.max_iter, "tol": self.options.tol,
+            cap = self.options.warm_max_iter if warm and self.options.warm_max_iter else self.options.max_iter
+            ipopt = {"print_level": 0, "max_iter": cap, "tol": self.options.tol,
                      "mu_init": self.options.mu_init, "barrier_tol_factor": self.options.barrier_tol_factor,
                      "max_hessian_perturbation": self.options.max_hessian_perturbation,
                      "mumps_pivot_order": 0, "sb": "yes"}  # AMD ordering: the fastest here
@@ -267,7 +271,7 @@ class WaiterOcp:
         else:  # the wrist follows s; its chain states are unused and pinned to 0
             lbx[1:4] = ubx[1:4] = lbx[5:8] = ubx[5:8] = lbx[9:12] = ubx[9:12] = 0.0
         start = np.concatenate([[0.0], self.wrist_start if self.options.tilt else np.zeros(3), np.zeros(8)])
-        lbx[:, 0] = ubx[:, 0] = start
+        lbx[:, 0] = ubx[:, 0] = start if self.start_state is None else self.start_state
         lbx[0, -1] = ubx[0, -1] = 1.0
         lbx[4:, -1] = ubx[4:, -1] = 0.0
         u_max = m * np.array([lim.s_ddd_max_1_s3] + [lim.wrist_jerk_max_rad_s3 * self.options.tilt] * 3)
@@ -283,7 +287,23 @@ class WaiterOcp:
         ubg = np.concatenate([np.zeros(self.nlp.n_defects), np.tile(row_hi, n + 1), np.zeros(2)])
         if not self.options.tilt:
             lbg[-2:], ubg[-2:] = -inf, inf  # level by construction
-        return lbw, ubw, lbg, ubg, self.parameters(m * self.contact_coefficients(mu) * t["non_slip"])
+        p = self.parameters(m * self.contact_coefficients(mu) * t["non_slip"])
+        if self.start_state is not None:
+            self._funnel(lbg, ubg, p)
+        return lbw, ubw, lbg, ubg, p
+
+    def _funnel(self, lbg: np.ndarray, ubg: np.ndarray, p: np.ndarray) -> None:
+        """Widen the first ``funnel_nodes`` nodes' row bounds to the given start state's own values,
+        fading linearly to the limits: a start that already breaks a limit (a re-plan right after
+        a cup slipped, at a lower mu) must get back within it as fast as the jerk allows, not at
+        node 0, where nothing can change (the online re-planner, ``planners.mpc``)."""
+        rows, nd = self.nlp.n_rows, self.nlp.n_defects
+        g0 = np.array(self.nlp.g_node(self.start_state[self.nlp.x_free] / self.nlp.x_scale, p)).ravel()
+        for k in range(min(max(self.funnel_nodes, 1), self.n + 1)):
+            w = 1.0 - k / max(self.funnel_nodes, 1)
+            block = slice(nd + k * rows, nd + (k + 1) * rows)
+            lbg[block] = np.minimum(lbg[block], w * g0 - 1e-9 * (k == 0))
+            ubg[block] = np.maximum(ubg[block], w * g0 + 1e-9 * (k == 0))
 
     def parameters(self, cone: np.ndarray) -> np.ndarray:
         """The NLP's parameter vector: each cup's cone coefficient (n_cups,), then this OCP's load."""
@@ -397,8 +417,11 @@ class WaiterOcp:
                                   f"s: {iterations} IPOPT iterations on the {self._mode} OCP had not converged "
                                   f"(nearly infeasible limits slow IPOPT down)")
         w = np.array(sol["x"]).ravel()
+        g = np.array(sol["g"]).ravel()
+        violation = float(np.max(np.concatenate([lbg - g, g - ubg, [0.0]])))  # of the rows, scaled as they are
         self.last = {"w": w, "lam_x": np.array(sol["lam_x"]).ravel(), "lam_g": np.array(sol["lam_g"]).ravel(),
-                     "mu": mu, "status": status, "success": bool(stats.get("success", False))}
+                     "mu": mu, "status": status, "success": bool(stats.get("success", False)),
+                     "violation": violation}
         return SolveReport(status, self.last["success"], int(stats.get("iter_count", progress.iterations)), wall,
                            float(w[0]))
 

@@ -75,30 +75,24 @@ def test_only_the_plant_sees_the_truth(scenario):
     assert gap[0] < 1e-6 < 10.0 < gap[1]
 
 
+def modules_naming(pattern: str, allowed: set) -> list[str]:
+    """The project's modules outside ``allowed`` whose text matches ``pattern``."""
+    regex = re.compile(pattern)
+    return [rel for package in ("waiter_env", "planners", "hil") for path in sorted((ROOT / package).rglob("*.py"))
+            if (rel := path.relative_to(ROOT).as_posix()) not in allowed and regex.search(path.read_text())]
+
+
 def test_no_planner_or_controller_reads_the_truth():
     """Static guard: ``.truth`` and ``true_robot_model`` appear only in the modules allowed to."""
-    pattern = re.compile(r"\.truth\b|true_robot_model|plant_urdf_text")
-    offenders = []
-    for package in ("waiter_env", "planners", "hil"):
-        for path in (ROOT / package).rglob("*.py"):
-            rel = path.relative_to(ROOT).as_posix()
-            if rel not in MAY_READ_TRUTH and pattern.search(path.read_text()):
-                offenders.append(rel)
-    assert offenders == []
+    assert modules_naming(r"\.truth\b|true_robot_model|plant_urdf_text", MAY_READ_TRUTH) == []
 
 
 def test_no_method_reads_the_cups_truth():
     """Static guard: the cups' true world (``true_cups``, ``with_cup_truth``) is read by the
-    plant, the scenario that carries it and the bench that builds the worlds and tells the oracle."""
-    pattern = re.compile(r"true_cups\(|with_cup_truth\(")
+    plant, the scenario that carries it and the bench that builds the worlds and tells the oracle
+    (the online re-planner, planners/mpc.py, among the rest, never)."""
     allowed = {"waiter_env/scenario.py", "waiter_env/plant/simulation.py", "planners/bench.py"}
-    offenders = []
-    for package in ("waiter_env", "planners", "hil"):
-        for path in (ROOT / package).rglob("*.py"):
-            rel = path.relative_to(ROOT).as_posix()
-            if rel not in allowed and pattern.search(path.read_text()):
-                offenders.append(rel)
-    assert offenders == []
+    assert modules_naming(r"true_cups\(|with_cup_truth\(", allowed) == []
 
 
 def test_plant_urdf_is_the_robot_the_plant_simulates(scenario, tmp_path):
