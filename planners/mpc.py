@@ -89,19 +89,28 @@ class MpcConfig:
 
 @dataclass
 class FrictionBelief:
-    """What the policy believes of mu (module docstring). ``held``: the largest demand that held."""
+    """What the policy believes of mu (module docstring).
+
+    Attributes:
+        low, high: the range mu lies in; ``high`` drops to the demand a cup slipped at.
+        asked: the largest demand asked for so far with no cup slipping (the probe's base).
+        held: the largest demand that no cup slipped at within ``credit_delay_s`` after it (a
+            slip shows some tens of ms late): mu is at least this.
+        slipped_cup: the first cup that slipped, or None.
+    """
 
     low: float
     high: float
+    asked: float = 0.0
     held: float = 0.0
     slipped_cup: int | None = None
 
     def demand(self, margin: float, probe_step: float) -> float:
         """|f_t| / f_z the next plan may ask for: margin below what held once a cup slipped, else a
-        probe step above it, between the range's low end and its high end (with margin)."""
+        probe step above what was asked, between the range's low end and its high end (with margin)."""
         if self.slipped_cup is not None:  # what the cups showed outranks the range
             return margin * (min(self.high, self.held) if self.held > 0 else self.high)
-        return float(np.clip(max(self.held, margin * self.low) + probe_step, margin * self.low, margin * self.high))
+        return float(np.clip(max(self.asked, margin * self.low) + probe_step, margin * self.low, margin * self.high))
 
 
 @dataclass
@@ -265,8 +274,10 @@ class MpcPolicy:
             b.high = min(b.high, float(max(r[1][cup] for r in self._recent)))
             self._set_cup_points(offsets)  # it stands elsewhere now
         credited = [r[1] for r in self._recent if r[0] <= t - self.config.credit_delay_s + 1e-9]
-        if b.slipped_cup is None and credited and np.all(np.isfinite(credited[-1])):
-            b.held = max(b.held, float(credited[-1].max()))  # asked for credit_delay_s ago, and no cup slid
+        if b.slipped_cup is None and np.all(np.isfinite(demand)):
+            b.asked = max(b.asked, float(demand.max()))
+            if credited:
+                b.held = max(b.held, float(credited[-1].max()))  # asked for credit_delay_s ago, and no cup slid
         return first
 
     def _replan(self, t_switch: float) -> None:
@@ -332,7 +343,8 @@ class MpcPolicy:
                 "late": int(np.sum(solve > period)), "failed": self.log.failed,
                 "iterations_mean": float(np.mean(self.log.iterations)) if self.log.iterations else float("nan"),
                 "initial_plan_s": self.log.initial_s,
-                "belief": {"mu_low": self.belief.low, "mu_high": self.belief.high, "held": self.belief.held,
+                "belief": {"mu_low": self.belief.low, "mu_high": self.belief.high, "asked": self.belief.asked,
+                           "held": self.belief.held,
                            "slipped_cup": self.belief.slipped_cup}}
 
 
