@@ -45,7 +45,7 @@ def main() -> None:
     open_loop = PlannedTrajectoryPolicy(traj, 0.01, nominal)
     rows = {name: {"open_loop": play(w, open_loop, open_loop.reset_options())} for name, w in worlds.items()}
     print(f"period {args.period_s * 1e3:.0f} ms; open loop: " + ", ".join(
-        f"{name} t_e {r['open_loop']['t_e_s']} s, slip {r['open_loop']['max_slip_mm']:.2f} mm"
+        f"{name} t_e {r['open_loop']['t_e_s'] or float('nan'):.3f} s, slip {r['open_loop']['max_slip_mm']:.2f} mm"
         for name, r in rows.items()))
     print("| n | world | re-plan p50 / p99 / max (ms) | late | failed | t_e (s) | t_e / open loop's | max slip (mm) |")
     print("|---|---|---|---|---|---|---|---|")
@@ -56,9 +56,9 @@ def main() -> None:
             r.update(policy.replan_stats())
             rows[name][f"n={n}"] = r
             base = rows["nominal"]["open_loop"]["t_e_s"]
-            ratio = "-" if r["t_e_s"] is None else f"{r['t_e_s'] / base:.3f}"
+            t_e, ratio = ("-", "-") if r["t_e_s"] is None else (f"{r['t_e_s']:.3f}", f"{r['t_e_s'] / base:.3f}")
             print(f"| {n} | {name} | {1e3 * r['solve_p50_s']:.0f} / {1e3 * r['solve_p99_s']:.0f} / "
-                  f"{1e3 * r['solve_max_s']:.0f} | {r['late']} of {r['replans']} | {r['failed']} | {r['t_e_s']} | "
+                  f"{1e3 * r['solve_max_s']:.0f} | {r['late']} of {r['replans']} | {r['failed']} | {t_e} | "
                   f"{ratio} | {r['max_slip_mm']:.2f} |", flush=True)
     print(json.dumps({"period_s": args.period_s, "worlds": rows}, default=float))
 
