@@ -12,7 +12,8 @@ the heaviest cups. The cups' mass does not enter the cones (eq. 19 is per unit m
 
 The plan's ``tau_ff`` is the nominal cups' (the cell's best guess), and ``plan.json`` gets a
 ``robust`` block: the nominal plan's t_e beside the robust one, and each range's share of the
-difference to first order (``range_costs``), the largest of which ``binds``.
+difference to first order (``range_costs``), the largest of which ``binds``. This module holds
+the parts; ``planners.ocp.plan_robust`` solves the nominal OCP, then the robust one from its optimum.
 """
 from __future__ import annotations
 
