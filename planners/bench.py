@@ -385,7 +385,7 @@ class Methods:
         self.nominal = nominal
         self._plans: OrderedDict = OrderedDict()
         self.built: dict = {}
-        self._models: dict = {}  # the RL policies, loaded when first asked for
+        self._models: dict = {}  # the RL policies and the MPC policies, built when first asked for
         self._naive_found: tuple | None = None
         from .ocp_nlp import TranscriptionCache
         self.transcriptions = TranscriptionCache()  # one compiled OCP serves every draw
@@ -622,7 +622,8 @@ def run_episode_spec(config: BenchConfig, nominal: Scenario, v: Variant, method:
     with one_math_thread(), tempfile.TemporaryDirectory(prefix="waiter_bench_") as tmp:
         env = make_bench_env(true, controller_model(known, Path(tmp) / "controller.json"), config.max_steps)
         try:
-            policy, options = methods.policy(method, known, env.unwrapped, oracle_scenario(known, true))
+            told = oracle_scenario(known, true) if method == "oracle" else None  # a validated copy: ~20 ms
+            policy, options = methods.policy(method, known, env.unwrapped, told)
             if isinstance(policy, Exception):
                 episode = failed_episode(method, v, f"no motion: {policy}")
             else:

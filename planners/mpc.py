@@ -193,9 +193,9 @@ class MpcPolicy:
         self._set_cup_points(self.offsets0)
         self.ocp.last = None
         start = time.perf_counter()
-        self.motion = self._first_plan(_chain_state(obs))
+        # the motions in force one after another, each from its t0_s on (a re-plan's from one period later)
+        self.segments = [self._first_plan(_chain_state(obs))]
         self.log.initial_s = time.perf_counter() - start
-        self.pending = None  # (t_switch, Motion)
         self.next_replan_s = self.config.period_s
 
     def _offsets(self, obs: np.ndarray) -> np.ndarray:
@@ -236,17 +236,17 @@ class MpcPolicy:
             self._start_episode(obs)
         self._t_last = t
         slipped = self._watch_cups(obs, t)
-        if self.pending is not None and t >= self.pending[0] - 1e-9:
-            self.motion, self.pending = self.pending[1], None
+        while len(self.segments) > 1 and self.segments[1].t0_s <= t + 1e-9:
+            self.segments.pop(0)
         if t >= self.next_replan_s - 1e-9 or slipped:  # a first slip re-plans at once
             self.next_replan_s = t + self.config.period_s
             self._replan(t + self.config.period_s)
         return self._track(obs, t)
 
     def _target(self, t_s: float) -> np.ndarray:
-        if self.pending is not None and t_s >= self.pending[0]:
-            return self.pending[1].state(t_s)[0]
-        return self.motion.state(t_s)[0]
+        """The chain state (12,) the motions in force put at t_s."""
+        motion = [m for m in self.segments if m.t0_s <= t_s + 1e-9][-1]
+        return motion.state(t_s)[0]
 
     def _track(self, obs: np.ndarray, t: float) -> np.ndarray:
         """``PlannedTrajectoryPolicy``'s dead-beat step onto the motion three steps ahead."""
@@ -281,10 +281,11 @@ class MpcPolicy:
         return first
 
     def _replan(self, t_switch: float) -> None:
-        """Re-plan from the state the current motion reaches at t_switch; keep it if that fails."""
-        if self.motion.end_s - t_switch < self.config.min_remaining_s:
+        """Re-plan from the state the latest motion (the one in force at t_switch) reaches there;
+        keep that motion if the re-plan fails."""
+        if self.segments[-1].end_s - t_switch < self.config.min_remaining_s:
             return
-        x0 = self.motion.state(t_switch)[0]
+        x0 = self.segments[-1].state(t_switch)[0]
         mu = self.belief.demand(self.margin, self.config.probe_step) / self.margin
         self.ocp.start_state = x0
         w0, lam = self._shifted_guess(t_switch)
@@ -303,13 +304,13 @@ class MpcPolicy:
             self.ocp.last = kept
             return
         self.log.iterations.append(report.iterations)
-        self.pending = (t_switch, self._motion_from_solution(t_switch))
+        self.segments.append(self._motion_from_solution(t_switch))
 
     def _shifted_guess(self, t_switch: float):
-        """The warm start: the current motion from t_switch to its end on the new node grid, and
+        """The warm start: the latest motion from t_switch to its end on the new node grid, and
         the last solve's multipliers moved to the same times (each node's and interval's, scaled
         by the intervals' length: a node stands for its share of the motion)."""
-        n, nlp, m = self.ocp.n, self.ocp.nlp, self.motion
+        n, nlp, m = self.ocp.n, self.ocp.nlp, self.segments[-1]
         T = max(m.end_s - t_switch, self.config.min_remaining_s)
         tau = np.linspace(0.0, T, n + 1)
         X = m.state(t_switch + tau)

@@ -39,9 +39,10 @@ def mpc_run(scenario, slick):
     replan = policy._replan
 
     def recording(t_switch):
+        before = [policy._target(t) for t in (t_switch - 0.01, t_switch)]  # what the drives would follow
         replan(t_switch)
-        if policy.pending is not None and policy.pending[0] == t_switch:
-            joins.append((policy.motion.state(t_switch)[0], policy.pending[1].state(t_switch)[0]))
+        if policy.segments[-1].t0_s == t_switch:
+            joins.append((before, [policy._target(t) for t in (t_switch - 0.01, t_switch)]))
 
     policy._replan = recording
     info, actions, slip = play(slick, policy)
@@ -64,7 +65,7 @@ def test_each_new_motion_joins_the_old_one_without_a_jump(mpc_run):
     joins = mpc_run[4]
     assert len(joins) > 20
     for old, new in joins:  # position, velocity and acceleration of p = (s, q4, q5, q6)
-        assert np.allclose(old, new, atol=1e-9)
+        assert np.allclose(old, new, atol=1e-9)  # the motion before t_switch is untouched, and at t_switch it joins
 
 
 def test_an_mpc_episode_repeats_exactly(scenario, slick, mpc_run):

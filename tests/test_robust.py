@@ -1,5 +1,5 @@
 """The robust plan: it keeps the cups where the nominal plan slides them, costs little t_e, puts its
-cones at the corner worlds, and a range too wide for any motion is one line, exit 2, in seconds."""
+cones at the corner worlds, and a range too wide for any motion is one line, exit 2, before IPOPT runs."""
 import json
 
 import numpy as np
@@ -7,6 +7,7 @@ import pytest
 from test_bad_input import cli
 from test_uncertainty import edited
 
+import waiter_cli
 from planners.ocp import WaiterOcp
 from planners.robust import robust_cones
 from waiter_env.control import with_cup_payload
@@ -24,22 +25,15 @@ def runs(tmp_path_factory, scenario):
     world = tmp / "hidden.toml"
     world.write_text(scenario.with_cup_truth(**HIDDEN).to_toml())
     out = {}
-    capfd = _NoCapture()
     for name, extra in (("nominal", ()), ("robust", ("--robust",))):
-        code, _ = cli(capfd, "plan", "--scenario", world, "--out", tmp / name, "--no-plots", "--no-level-check", *extra)
+        code = waiter_cli.main([str(a) for a in ("plan", "--scenario", world, "--out", tmp / name, "--no-plots",
+                                                 "--no-level-check", *extra)])
         assert code == 0, name
-        run_code, lines = cli(capfd, "run", tmp / name / "plan.npz", "--out", tmp / f"run_{name}")
-        out[name] = {"plan": json.loads((tmp / name / "plan.json").read_text()), "exit": run_code, "lines": lines,
+        run_code = waiter_cli.main(["run", str(tmp / name / "plan.npz"), "--out", str(tmp / f"run_{name}")])
+        out[name] = {"plan": json.loads((tmp / name / "plan.json").read_text()), "exit": run_code,
                      "run": json.loads((tmp / f"run_{name}" / "run.json").read_text()),
                      "traj": Trajectory.load(tmp / name / "plan.npz")}
     return out
-
-
-class _NoCapture:
-    """Stands in for pytest's capfd in a module fixture: the commands' stderr is not inspected."""
-
-    def readouterr(self):
-        return type("Captured", (), {"err": "", "out": ""})()
 
 
 def test_the_robust_plan_keeps_the_cups_where_the_nominal_plan_slides_them(runs):
