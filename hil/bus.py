@@ -262,10 +262,12 @@ class Link:
         wall_clock: stamp frames with the wall clock (paced runs) instead of ``t0_s`` + bus time.
         receive_thread: on a python-can bus, receive in a ``can.Notifier`` thread per side
             (module docstring) instead of polling after each transmission.
+        caller_receives: the caller reads its python-can bus itself and hands frames to
+            ``receive`` (``hil.drives_server``): no polling after each transmission either.
     """
 
     def __init__(self, config: BusConfig, clock: Callable[[], float], faults=None, wall_clock: bool = False,
-                 receive_thread: bool = False):
+                 receive_thread: bool = False, caller_receives: bool = False):
         self.config = config
         self.clock = clock
         self.faults = faults
@@ -290,6 +292,7 @@ class Link:
         self._queue: deque = deque()
         self._pumping = False
         self.receive_thread = receive_thread and not config.simulated
+        self.caller_receives = caller_receives
         self.lock = threading.RLock()
         self.receive_error: str | None = None
         self._notifiers: dict[str, can.Notifier] = {}
@@ -489,8 +492,8 @@ class Link:
 
     def _pump_polling(self) -> bool:
         """Receive what the python-can buses have; whether anything came."""
-        if self.receive_thread:
-            return False  # the Notifier threads deliver
+        if self.receive_thread or self.caller_receives:
+            return False  # the Notifier threads or the caller deliver
         timeout = self.config.recv_timeout_s
         got = False
         busy = True

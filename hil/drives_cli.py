@@ -96,7 +96,7 @@ def cmd_drives(args) -> int:
     from waiter_env.console import json_line
     from waiter_env.scenario import load_scenario
 
-    from .drives_server import DrivesServerError, ServeConfig, print_ready, serve_drives
+    from .drives_server import DrivesServerError, ServeConfig, print_ready, serve_drives, warn_stall
     from .master import DriveSettings
 
     scenario = with_truth_seed(load_scenario(args.scenario), args)
@@ -121,12 +121,13 @@ def cmd_drives(args) -> int:
                          args.bridge, DriveSettings(loss_limit_cycles=args.loss_cycles),
                          drive_faults=_drive_faults(args.fault))
     summary = serve_drives(scenario, config, args.out, args.can_log, q0, {"scenario_sha256": scenario.sha256()},
-                           ready=print_ready, plots=args.plots)
+                           ready=print_ready, plots=args.plots, on_stall=warn_stall)
     keys = ("t_s", "rtf", "max_cup_slip_m", "drive_faults", "error", "stopped_by")
     line = {k: summary[k] for k in keys}
     line["drive_faults"] = len(summary["drive_faults"])
     timing = summary["jitter"]
     line["missed_deadlines"] = timing["missed_deadlines"]
+    line["longest_stall_ms"] = round(timing["longest_stall_ms"], 2)
     line["late_sync_share"] = timing["sync"]["late_share"]
     print(json_line(line))
     for text in failures(summary["checks"]):

@@ -33,9 +33,11 @@ exact counts and 1 us histograms (``_Series``); the log is streamed to disk.
 from __future__ import annotations
 
 import ctypes
+import gc
 import http.client
 import logging
 import signal
+import socket
 import sys
 import threading
 import time
@@ -60,9 +62,10 @@ from .units import (ACCEL_UNIT_RAD_S2, POSITION_UNIT_RAD, RATED_TORQUE_FRACTION,
                     to_increments)
 
 STEPS_PER_CUP_SAMPLE = 25  # the cups are sampled every 10 ms of plant time, as the runner does
-CHUNK_STEPS = 25_000       # the trace grows in chunks of 10 s of plant time
+CHUNK_STEPS = 2_500        # the trace grows in chunks of 1 s of plant time (one chunk's fold: < 0.5 ms)
 TRACE_KEEP_S = 600.0       # hil_trace.npz keeps the last 10 minutes of a longer session
 HIST_MAX_US = 1_000_000    # timing histograms: 1 us bins up to 1 s
+STAMP_TRUST_S = 10.0       # a frame's timestamp further from now than this is another clock's: not used
 
 
 class DrivesServerError(WaiterError, ValueError):
@@ -167,7 +170,9 @@ class _Series:
         a = np.abs(self._buf[:self._i]) * 1e6
         if a.size:
             self.max_abs = max(self.max_abs, float(a.max()))
-            self._hist += np.bincount(np.minimum(a, HIST_MAX_US).astype(np.int64), minlength=HIST_MAX_US + 1)
+            # in place, touching only the chunk's bins (a bincount of the whole range would allocate
+            # and add 8 MB: a 10-20 ms stall of the loop)
+            np.add.at(self._hist, np.minimum(a, HIST_MAX_US).astype(np.int64), 1)
             self.n += a.size
         self._i = 0
 
@@ -329,6 +334,91 @@ def start_bridge(host: str, port: int, channel: str):
     return server
 
 
+class _Cork:
+    """TCP_CORK on a python-can-remote bus's socket (through python-can's public ``fileno``): the
+    frames the drives send within one loop step (six TPDOs after a SYNC) leave in one TCP segment
+    instead of one each, which spares the loopback path and the bridge a wake-up per frame (the
+    drives' sends were a third of the station's time at a 2 ms cycle). No-op on other interfaces."""
+
+    def __init__(self, bus, interface: str):
+        self._sock, self.held = None, False
+        if interface == "remote":
+            try:
+                self._sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_STREAM)  # a dup: closed here
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
+            except (OSError, AttributeError, NotImplementedError):
+                self._sock = None
+
+    def hold(self) -> None:
+        if self._sock is not None and not self.held:
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
+            self.held = True
+
+    def flush(self) -> None:
+        if self.held:
+            self.held = False
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
+
+    def close(self) -> None:
+        if self._sock is not None:
+            try:
+                self.flush()
+            except OSError:
+                pass
+            self._sock.close()
+            self._sock = None
+
+
+@dataclass
+class StationStalls:
+    """The station's own lateness against the wall clock, in episodes: an episode starts when a
+    step starts more than ``window_s`` (the drives' SYNC-loss window, 0x2020 x 0x60C2) late and
+    ends once the loop has caught up; each is the station's stall, never the master's. ``on_stall``
+    is told (lateness s, plant time s) at the end of each episode."""
+
+    window_s: float = np.inf
+    episodes: int = 0
+    longest_s: float = 0.0
+    longest_at_s: float | None = None
+    first: list = field(default_factory=list)  # (plant time s, lateness s) of the first 20 episodes
+    on_stall: object = None
+    _worst_s: float = 0.0
+    _at_s: float = 0.0
+
+    def step(self, late_s: float, plant_t_s: float, dt_s: float) -> None:
+        if late_s > self.window_s:
+            if late_s > self._worst_s:
+                self._worst_s, self._at_s = late_s, plant_t_s
+        elif self._worst_s and late_s < dt_s:  # caught up: the episode ends
+            self._end()
+
+    def _end(self) -> None:
+        self.episodes += 1
+        if self._worst_s > self.longest_s:
+            self.longest_s, self.longest_at_s = self._worst_s, self._at_s
+        if len(self.first) < 20:
+            self.first.append((self._at_s, self._worst_s))
+        if self.on_stall is not None:
+            self.on_stall(self._worst_s, self._at_s)
+        self._worst_s = 0.0
+
+    def finish(self) -> None:
+        if self._worst_s:
+            self._end()
+
+    def as_dict(self) -> dict:
+        return {"sync_loss_window_ms": self.window_s * 1e3 if np.isfinite(self.window_s) else None,
+                "beyond_window": self.episodes,
+                "longest_beyond_window_ms": self.longest_s * 1e3, "longest_at_s": self.longest_at_s,
+                "first": [{"t_s": t, "late_ms": late * 1e3} for t, late in self.first]}
+
+
+def warn_stall(late_s: float, plant_t_s: float, stream=sys.stderr) -> None:
+    print(f"waiter hil drives: warning: the station itself fell {late_s * 1e3:.1f} ms behind the wall clock at "
+          f"t = {plant_t_s:.3f} s, beyond the drives' SYNC-loss window; frames were applied at their arrival "
+          "times, so this is no fault of the master's", file=stream, flush=True)
+
+
 class _LibraryLog(logging.Handler):
     """canopen's and python-can's log records while serving, kept as one-line messages for hil.json
     (canopen's SDO server logs a traceback for a request it cannot parse, after aborting it)."""
@@ -365,9 +455,11 @@ class DriveServer:
         scenario: the world (plant, limits, truth).
         config: bus, cycle, duration.
         q0: (6,) start joints, rad (default: the path start with the tray level).
+        on_stall: called (lateness s, plant time s) after each stall of the station's own beyond
+            the drives' SYNC-loss window (``StationStalls``).
     """
 
-    def __init__(self, scenario, config: ServeConfig, q0=None):
+    def __init__(self, scenario, config: ServeConfig, q0=None, on_stall=None):
         from waiter_env.plant.simulation import Plant, PlantConfig, default_start
 
         self.scenario, self.config = scenario, config
@@ -382,7 +474,7 @@ class DriveServer:
             bus = BusConfig(config.interface, config.channel, cycle_s=config.cycle_s)
         self.bus_config = bus
         # frames are stamped with the wall clock; heartbeats and events run on plant time
-        self.link = Link(bus, self.plant_time_s, wall_clock=True)
+        self.link = Link(bus, self.plant_time_s, wall_clock=True, caller_receives=True)
         q0 = default_start(scenario) if q0 is None else np.asarray(q0, float)
         try:
             self.ods = object_dictionaries(NODE_IDS)
@@ -398,9 +490,12 @@ class DriveServer:
         self.link.handlers["drives"] = self._arrive
         self._pending: deque = deque()
         self._arrival_s = 0.0
+        self._empty_s = time.time()  # when the receive queue was last seen empty (epoch s)
+        self._last_ts = 0.0
         self.library_log = _LibraryLog()
         self._epoch_offset_s = time.time() - time.perf_counter()
         self.bus = self.link.buses["drives"]
+        self._cork = _Cork(self.bus, bus.interface)
         self.plant = Plant(scenario, PlantConfig(), q0)
         self.dt_s = self.plant.dt_s
         model = scenario.robot_model(friction=False)
@@ -412,6 +507,7 @@ class DriveServer:
         self.jitter = _Series()
         self.max_lateness_s = 0.0
         self.missed_deadlines = 0
+        self.stalls = StationStalls(on_stall=on_stall)
         self.sync_count, self.sync_late, self.sync_early = 0, 0, 0
         self.sync_interval_jitter = _Series(1000)
         self._last_sync_step, self._last_sync_wall_s = 0, 0.0
@@ -461,14 +557,17 @@ class DriveServer:
         self.trace.cycle(steps * self.dt_s, [d.sm.statusword for d in self.station.drives], plant._q)
 
     def _arrive(self, msg: can.Message) -> None:
-        """A frame from the bus: queued with its arrival time (the interface's timestamp when it
-        is this host's clock, as SocketCAN's and python-can-remote's are; else now) until the
-        plant step at that time, so that frames that piled up while the loop was behind still
-        reach the drives at their own times, between the steps they came between."""
+        """A frame from the bus: queued with its arrival time until the plant step at that time,
+        so that frames that piled up while the loop was behind still reach the drives at their own
+        times, between the steps they came between. The arrival time is the interface's timestamp
+        when it is this host's clock (SocketCAN's, python-can-remote's); without one, the moment
+        the receive queue was last seen empty: a frame that waited in the queue while the loop
+        was busy is never taken for one that came late."""
         now = time.time()
         ts = msg.timestamp
-        if not now - 1.0 <= ts <= now + 1e-3:
-            ts = now
+        if not now - STAMP_TRUST_S <= ts <= now + 1e-3:
+            ts = self._empty_s
+        ts = self._last_ts = max(ts, self._last_ts)  # in order
         self._pending.append((ts - self._epoch_offset_s, msg))
 
     def _release(self, until: float) -> None:
@@ -486,6 +585,7 @@ class DriveServer:
             self._bus_lost(exc)
             return False
         if msg is None:
+            self._empty_s = time.time()
             return False
         self._arrive(msg)
         return True
@@ -506,7 +606,9 @@ class DriveServer:
                 log.write(record, min(len(record), 16))
                 continue
             if self._receive(remaining):
+                self._cork.hold()  # the drives' answers leave together
                 self._release(time.perf_counter())
+                self._cork.flush()
 
     # --- the loop ----------------------------------------------------------------------------
     def boot(self) -> None:
@@ -526,6 +628,11 @@ class DriveServer:
             sys.setswitchinterval(2e-4)
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.library_log.__enter__()
+        self.stalls.window_s = self.sync_loss_window_s()
+        # the set-up's objects (EDS, plant, scenario) are never scanned again: a full collection
+        # of them held the loop up for 40-55 ms a few seconds into every session
+        gc.collect()
+        gc.freeze()
         t0 = time.perf_counter()
         self._epoch_offset_s = time.time() - t0
         self.boot()
@@ -533,7 +640,9 @@ class DriveServer:
         try:
             while self._stop is None and (n_steps is None or k < n_steps):
                 deadline = t0 + k * dt
+                self._flush_sends()
                 self._wait_until(deadline)
+                self._cork.hold()
                 while self._receive(0.0):  # whatever came in meanwhile (also when behind) ...
                     pass
                 self._release(deadline)  # ... reaches the drives if it came before this step's time
@@ -542,6 +651,7 @@ class DriveServer:
                 lateness.append(late)
                 if late > self.max_lateness_s:
                     self.max_lateness_s = late
+                self.stalls.step(late, plant.steps * dt, dt)
                 if k:
                     jitter.append(start - prev_start - dt)
                 prev_start = start
@@ -558,16 +668,26 @@ class DriveServer:
                     trace.cup(plant.steps * dt, plant.cup_slip_m(), plant.cup_sink_m())
                     if plant.steps % 250 == 1:  # every 0.1 s: the master may have written another cycle
                         self._expected_steps = self.expected_sync_steps()
+                        self.stalls.window_s = self.sync_loss_window_s()
                 k += 1
                 if time.perf_counter() > t0 + k * dt:
                     self.missed_deadlines += 1
         finally:
+            self._flush_sends()
             self.wall_s = time.perf_counter() - t0
+            self.stalls.finish()
+            gc.unfreeze()
             sys.setswitchinterval(switch)
             self.library_log.__exit__(None, None, None)
             for s, h in old.items():
                 signal.signal(s, h)
         self.stopped_by = self._stop or "seconds"
+
+    def _flush_sends(self) -> None:
+        try:
+            self._cork.flush()
+        except OSError as exc:
+            self._bus_lost(exc)
 
     def _on_signal(self, signum, frame) -> None:
         self._stop = signal.Signals(signum).name
@@ -578,6 +698,10 @@ class DriveServer:
         p = self.station.drives[0].node.sdo[0x60C2]
         return max(1, int(round(p[1].raw * 10.0 ** p[2].raw / self.dt_s)))
 
+    def sync_loss_window_s(self) -> float:
+        """The shortest SYNC-loss window of the drives: 0x2020 bus cycles of 0x60C2, s."""
+        return min(d.p.loss_limit * d.p.cycle_s for d in self.station.drives)
+
     def timing(self) -> dict:
         """Lateness, cycle-to-cycle jitter, missed deadlines and SYNC arrivals, us (exact counts;
         percentiles to 1 us, ``_Series``)."""
@@ -585,7 +709,8 @@ class DriveServer:
         out = {"steps": int(late.n + late._i), "period_us": self.dt_s * 1e6,
                "missed_deadlines": int(self.missed_deadlines), "lateness": late.stats(),
                "cycle_to_cycle_jitter": self.jitter.stats(), "late_steps": late.count_above(self.dt_s),
-               "max_behind_steps": int(np.floor(self.max_lateness_s / self.dt_s))}
+               "max_behind_steps": int(np.floor(self.max_lateness_s / self.dt_s)),
+               "longest_stall_ms": self.max_lateness_s * 1e3, "stalls": self.stalls.as_dict()}
         intervals = max(self.sync_count - 1, 0)
         out["sync"] = {"count": self.sync_count, "expected_interval_steps": self.expected_sync_steps(),
                        "late_cycles": int(self.sync_late), "early_cycles": int(self.sync_early),
@@ -662,6 +787,9 @@ class DriveServer:
             plot_replay(trace, out_dir, None, summary["drive_events"], None, NODE_IDS)
 
     def close(self) -> None:
+        cork = getattr(self, "_cork", None)
+        if cork is not None:
+            cork.close()
         if self._log is not None:
             self._log.finish(ok=False)
             self._log = None
@@ -682,15 +810,15 @@ def log_path(can_log: str | None, out_dir: Path) -> Path:
 
 
 def serve_drives(scenario, config: ServeConfig, out_dir, can_log: str | None = None, q0=None,
-                 extra: dict | None = None, ready=None, plots: bool = True) -> dict:
+                 extra: dict | None = None, ready=None, plots: bool = True, on_stall=None) -> dict:
     """Build the station, serve it (``DriveServer.run``), write the outputs; return hil.json's content.
 
     ``ready(server)`` is called once the drives are up and before the loop starts (the CLI prints
-    where to connect)."""
+    where to connect); ``on_stall`` as ``DriveServer``'s (the CLI warns on stderr)."""
     out_dir = Path(out_dir)
     check_output_folder(out_dir)
     path = log_path(can_log, out_dir)
-    server = DriveServer(scenario, config, q0)
+    server = DriveServer(scenario, config, q0, on_stall)
     try:
         if ready is not None:
             ready(server)
