@@ -8,8 +8,12 @@ Modules, one job each:
   with wire time, error counters and bus-off, that dispatches frames
   synchronously between the master and the drive station, with fault injection and recording.
 - ``cia402``: the drive side of the CiA 402 state machine.
-- ``drive``: the drive emulator (``canopen.LocalNode`` from ``drive402.eds``), its 400 us loop,
-  faults and EMCY; ``DriveStation`` hosts six of them and checks every frame.
+- ``node``: the drive's CiA 301 node (``canopen.LocalNode`` from ``drive402.eds``): SDO checked
+  against the EDS with the standard's aborts, NMT resets.
+- ``drive``: the drive emulator on that node, its 400 us loop, the cyclic modes, faults and EMCY;
+  ``DriveStation`` hosts six of them and checks every frame.
+- ``profiles``: profile position, profile velocity and homing (trapezoid ramps, set-point
+  handshake, home offset) on the drive's loop.
 - ``master``: canopen's ``Network`` + ``BaseNode402`` + ``SyncProducer``: SDO configuration,
   state machine, cyclic setpoints and feedback, the watch of every drive (quick stop of all).
 - ``runner``: lock-step (and wall-clock paced) cycles of bus, drives and plant; ``MasterRig``:

@@ -28,7 +28,8 @@ FAULT_RESET_BIT = 0x80
 ENERGISED = (OPERATION_ENABLED, QUICK_STOP_ACTIVE, FAULT_REACTION_ACTIVE)
 
 MODE_CSP, MODE_CSV, MODE_CST = 8, 9, 10
-SUPPORTED_MODES = (MODE_CSP, MODE_CSV, MODE_CST)
+MODE_PP, MODE_PV, MODE_HM = 1, 3, 6
+SUPPORTED_MODES = (MODE_PP, MODE_PV, MODE_HM, MODE_CSP, MODE_CSV, MODE_CST)  # 6502h = 0x3A5
 QUICK_STOP_OPTIONS = (0, 1, 2, 5, 6)  # 605Ah: 3, 4 (current / voltage limit) are not emulated
 FAULT_REACTION_OPTIONS = (0, 1, 2)    # 605Eh: disable drive, slow-down ramp, quick-stop ramp
 # 6007h abort connection option code (the reaction to a lost heartbeat)

@@ -8,7 +8,12 @@ gives the SDO server, NMT slave, heartbeat producer (0x1017) and EMCY producer. 
 - modes CSP, CSV and CST (0x6060/0x6061). The synchronous RPDOs (target position 0x607A with
   velocity offset 0x60B1, torque offset 0x60B2) are latched at SYNC as the setpoint for one bus
   cycle later; between two setpoints the 400 us loop interpolates the position with a cubic
-  Hermite (knot slopes: the velocity offsets), the velocity and torque offsets linearly;
+  Hermite (knot slopes: the velocity offsets), the velocity and torque offsets linearly; a
+  target outside the software position limits 0x607D is refused (as a missing setpoint: the
+  demand never jumps to the limit) with statusword bit 11 and EMCY 0x8612;
+- the profile modes PP, PV and HM (``hil.profiles``): a trajectory generator on the same loop,
+  no SYNC watchdog; a mode switch while moving starts the new mode from the present demand; the
+  position values (0x6064, 0x607A, 0x607D) are taken from the home position once homed;
 - the internal loop, every 400 us: ``waiter_env.control.CascadedPD`` (position P -> velocity PI,
   gains 0x2010-0x2014 written by SDO) plus the torque offset, limited to 0x6072;
 - faults: a following error beyond 0x6065 for longer than 0x6066 (EMCY 0x8611), SYNC or the
@@ -52,7 +57,7 @@ from canopen.sdo import SdoAbortedError
 
 from waiter_env.control import CascadedPDGains, ControlError
 
-from . import cia402
+from . import cia402, profiles
 from .bus import SyncNetwork
 from .node import (ABORT_INCOMPATIBLE, ABORT_MAX_BELOW_MIN, ABORT_NO_SUBINDEX, ABORT_NOT_IN_OD,  # noqa: F401
                    ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH, ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE_HIGH,
@@ -247,7 +252,7 @@ class DriveEmulator:
         self._fe_time_s = 0.0
         self._ramp_v, self._ramp_q = np.inf, float(q0_rad)
         self._target_vel, self._target_tau = 0.0, 0.0
-        self._follows = self._at_target = False
+        self._follows = self._at_target = self._limited = False
         self._t_s = 0.0  # the drive's own loop time
         self._last_sync_s: float | None = None
         self._event_tpdos: list[_EventTpdo] = []
@@ -257,6 +262,9 @@ class DriveEmulator:
         self._heard_s: dict[int, float] = {}  # producer -> when its last heartbeat came (monitoring started)
         self._hb_wake_s = np.inf
         self.heartbeat_ids: set[int] = set()
+        self.frame = profiles.PositionFrame()
+        self.profile = profiles.ProfileMotion(profiles.ProfileParams(), self.frame, self.dt_s, self._axis_limits,
+                                              self._profile_event)
         self.node.validators.append(self._validate)
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
@@ -296,6 +304,7 @@ class DriveEmulator:
         self._ramp_v = np.inf
         self._engage_brake(self.q_rad)
         self.error_code, self._error_register = 0, 0
+        self.frame.home_rad = self.frame.offset_rad = 0.0  # the home is lost with the application
         self._rx, self._fresh_objs = {}, set()
         self._missed_in_row, self._fe_time_s, self._follows, self._at_target = 0, 0.0, False, False
 
@@ -326,9 +335,10 @@ class DriveEmulator:
     def _reload_parameters(self) -> None:
         """Every parameter the loop caches, from the dictionary (power-up, NMT resets)."""
         for index in (0x6065, 0x6066, 0x605A, 0x605E, 0x6085, 0x6084, 0x6076, 0x6072, 0x2020, 0x2021, 0x6007,
-                      0x6067, 0x1006, 0x2010, 0x2011, 0x2012, 0x2013, 0x2014, 0x6060):
+                      0x6067, 0x1006, 0x2010, 0x2011, 0x2012, 0x2013, 0x2014, 0x6060, 0x6081, 0x6083, 0x607F,
+                      0x606D, 0x607C, 0x6098, 0x609A, 0x2040):
             self._on_write(index, 0, None, None, self.node.value(index))
-        for index, subs in ((0x607D, (1, 2)), (0x60C2, (1, 2))):
+        for index, subs in ((0x607D, (1, 2)), (0x60C2, (1, 2)), (0x6099, (1, 2))):
             for sub in subs:
                 self._param(index, sub, self.node.value(index, sub))
         self._configure_consumers()
@@ -337,6 +347,8 @@ class DriveEmulator:
     def _validate(self, index, subindex, od, value) -> None:
         """The drive's own value rules beyond the EDS limits (SdoAbortedError refuses the write)."""
         if index == 0x6060 and value not in cia402.SUPPORTED_MODES:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if index == 0x6098 and value not in profiles.HOMING_METHODS:  # a method this drive does not offer
             raise SdoAbortedError(ABORT_VALUE_RANGE)
         if index == 0x605A and value not in cia402.QUICK_STOP_OPTIONS:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -362,8 +374,7 @@ class DriveEmulator:
         elif index in (0x2010, 0x2011, 0x2012, 0x2013, 0x2014):
             self.p.gains[index] = float(value)
         elif index in CYCLIC_SETPOINTS:
-            self._rx[index] = int(value)
-            self._fresh_objs.add(index)
+            self._setpoint(index, int(value))
         else:
             self._param(index, subindex, value)
 
@@ -373,8 +384,17 @@ class DriveEmulator:
         elif index == 0x1016:
             self._configure_consumers()
 
+    def _setpoint(self, index: int, value: int) -> None:
+        self._rx[index] = value
+        self._fresh_objs.add(index)
+        if index == 0x60FF:
+            self.profile.target_velocity_rad_s = value * VELOCITY_UNIT_RAD_S
+            if self.mode == profiles.MODE_PV:
+                self._publish_status()  # bit 10 drops at once for a new target velocity
+
     def _param(self, index, subindex, value) -> None:
         p = self.p
+        self.profile.p.update(index, subindex, value)  # the profile objects (0x6081-0x609A, 0x6084)
         if index == 0x6065:
             p.fe_window_rad = value * POSITION_UNIT_RAD
         elif index == 0x6066:
@@ -421,7 +441,7 @@ class DriveEmulator:
         if index in (0x6061, 0x6060):
             return self.mode
         if index == 0x6064:
-            return to_increments(self.q_rad, POSITION_UNIT_RAD)
+            return to_increments(self.frame.value(self.q_rad), POSITION_UNIT_RAD)
         if index == 0x606C:
             return to_increments(self.qd_rad_s, VELOCITY_UNIT_RAD_S)
         if index == 0x6077:
@@ -457,6 +477,10 @@ class DriveEmulator:
         after = self.sm.command(cw)
         if after != before:
             self._entered(before, after)
+        elif after == cia402.OPERATION_ENABLED and self.mode in profiles.PROFILE_MODES:
+            target = self._rx.get(0x607A)
+            self.profile.controlword(cw, target * POSITION_UNIT_RAD if target is not None
+                                     else self.frame.value(self.profile.pos_rad))
         self._publish_status()
 
     def _entered(self, before: str, after: str) -> None:
@@ -521,25 +545,46 @@ class DriveEmulator:
         self._hold_tau_nm = tau0
         self._fresh_objs = set()
         self._missed_in_row, self._since_sync_steps, self._fe_time_s = 0, 0, 0.0
-        self._follows = self._at_target = False
+        self._follows = self._at_target = self._limited = False
         self.sm.flags &= ~cia402.FOLLOWING_ERROR
+        self.profile.start(self.mode, self.q_rad, 0.0, self.sm.last_controlword)
 
     def _set_mode(self, mode: int) -> None:
         if mode not in cia402.SUPPORTED_MODES:
             self._event(f"mode {mode} not supported, kept {self.mode}")
             return
+        if mode != self.mode and self.sm.state == cia402.OPERATION_ENABLED:
+            self._hand_over(mode)
         self.mode = mode
         self._publish_status()
+
+    def _hand_over(self, mode: int) -> None:
+        """A mode switch while enabled (moving or not): the new mode starts from the present
+        demand, position and velocity (``hil.profiles``)."""
+        if self.mode in profiles.PROFILE_MODES:
+            pos, vel = self.profile.pos_rad, self.profile.vel_rad_s
+        else:
+            pos, vel, _ = self._demand_at(self._phase_steps)
+        if mode in profiles.PROFILE_MODES:
+            self.profile.start(mode, pos, vel, self.sm.last_controlword)
+            return
+        self._k1 = self._k0 = _Knot(pos, vel, self._hold_tau_nm)  # continues at vel until the next knot
+        self._pending, self._table, self._phase_steps = None, None, self._steps_per_cycle
+        self._fresh_objs, self._missed_in_row, self._since_sync_steps = set(), 0, 0
 
     def _status_flags(self) -> int:
         """The statusword's condition bits (7, 10, 12, 13) as the drive's state has them now."""
         st = self.sm.state
         flags = self.sm.flags & cia402.FOLLOWING_ERROR
-        if st == cia402.OPERATION_ENABLED:
+        if st == cia402.OPERATION_ENABLED and self.mode in profiles.PROFILE_MODES:
+            flags |= self.profile.status_bits(self.q_rad, self.qd_rad_s, self.p.position_window_rad)
+        elif st == cia402.OPERATION_ENABLED:
             if self._follows:
                 flags |= cia402.DRIVE_FOLLOWS
             if self._at_target:
                 flags |= cia402.TARGET_REACHED
+            if self._limited:
+                flags |= cia402.INTERNAL_LIMIT
         elif st == cia402.QUICK_STOP_ACTIVE and not np.isfinite(self._ramp_v):
             flags |= cia402.TARGET_REACHED  # CiA 402, 6041h bit 10: set at the end of a quick stop
         # warning (bit 7): a cycle without setpoints, a following error inside its timeout, or a
@@ -594,6 +639,22 @@ class DriveEmulator:
     # --- faults ------------------------------------------------------------------------------
     def _event(self, what: str, code: int = 0) -> None:
         self.events.append(DriveEvent(self.clock(), self.id, what, code))
+
+    def _axis_limits(self) -> tuple[float, float]:
+        """The software position limits 0x607D as axis positions (relative to the home position)."""
+        return self.frame.limits(self.p.pos_min_rad, self.p.pos_max_rad)
+
+    def _profile_event(self, what: str, code: int) -> None:
+        self._event(what, code)
+        if code:
+            self._emcy(code, ERR_REG_GENERIC | ERR_REG_PROFILE)
+
+    def _reference_limit(self, value_rad: float) -> None:
+        """A CSP target outside 0x607D: refused (the interpolation extrapolates), statusword bit 11,
+        EMCY 0x8612 once until a target within the limits comes."""
+        if not self._limited:
+            self._limited = True
+            self._profile_event(f"target {value_rad:+.6f} rad outside 0x607D refused", profiles.EMCY_REFERENCE_LIMIT)
 
     def _emcy(self, code: int, register: int) -> None:
         """EMCY, where CiA 301 allows it: PRE-OPERATIONAL and OPERATIONAL (not STOPPED)."""
@@ -721,8 +782,7 @@ class DriveEmulator:
             elif index == 0x6060:
                 self._set_mode(value)
             elif index in CYCLIC_SETPOINTS:
-                self._rx[index] = value
-                self._fresh_objs.add(index)
+                self._setpoint(index, value)
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         if self.node.nmt.state != "OPERATIONAL":
@@ -732,8 +792,9 @@ class DriveEmulator:
         # SYNC after fresh setpoints is the transport's jitter (a master or bridge that was
         # descheduled sends its cycles in a burst): a real cycle, which the interpolation
         # resynchronises to (``_latch``). Only an enabled drive judges it: outside OPERATION
-        # ENABLED there is no interpolation a duplicate could corrupt, and no setpoints to tell
-        if (period > 0 and self._last_sync_s is not None and self.sm.state == cia402.OPERATION_ENABLED
+        # ENABLED (or in a profile mode) there is no interpolation a duplicate could corrupt
+        cyclic = self.sm.state == cia402.OPERATION_ENABLED and self.mode not in profiles.PROFILE_MODES
+        if (period > 0 and self._last_sync_s is not None and cyclic
                 and self._t_s - self._last_sync_s < EARLY_SYNC_FRACTION * period - 1e-9
                 and not (self._cyclic_objs and self._cyclic_objs <= self._fresh_objs)):
             self._early_sync()
@@ -741,7 +802,7 @@ class DriveEmulator:
         self._last_sync_s = self._t_s
         self.counters.syncs += 1
         self._since_sync_steps = 0
-        if self.sm.state == cia402.OPERATION_ENABLED:
+        if cyclic:
             self._latch()
         else:
             self._fresh_objs = set()  # the setpoints of this cycle are spent (a duplicate SYNC is told by none)
@@ -776,8 +837,14 @@ class DriveEmulator:
         last = self._pending if self._pending is not None else self._k1
         T, rx, fresh = self.p.cycle_s, self._rx, self._fresh_objs
         rated = self.p.rated_torque_nm
-        pos = rx[0x607A] * POSITION_UNIT_RAD if 0x607A in fresh else last.pos_rad + last.vel_rad_s * T
-        pos = min(max(pos, self.p.pos_min_rad), self.p.pos_max_rad)
+        lo, hi = self._axis_limits()
+        if 0x607A in fresh and not lo <= self.frame.axis(rx[0x607A] * POSITION_UNIT_RAD) <= hi:
+            self._reference_limit(rx[0x607A] * POSITION_UNIT_RAD)  # refused: as if it had not come
+            fresh.discard(0x607A)
+        elif 0x607A in fresh:
+            self._limited = False
+        pos = self.frame.axis(rx[0x607A] * POSITION_UNIT_RAD) if 0x607A in fresh else last.pos_rad + last.vel_rad_s * T
+        pos = min(max(pos, lo), hi)
         if self._linear:  # no velocity offset mapped: the segment's slope (CiA 402 linear interpolation)
             vel = (pos - last.pos_rad) / T if 0x607A in fresh else last.vel_rad_s
         else:
@@ -890,6 +957,11 @@ class DriveEmulator:
         return out
 
     def _operate(self, q: float, qd: float) -> float:
+        if self.mode in profiles.PROFILE_MODES:  # no SYNC watchdog: a profile mode needs no SYNC
+            q_ref, v_ref = self.profile.step(q)
+            self._check_following_error(q_ref - q)
+            self._publish_status()
+            return self._hold_tau_nm + self.pd.torque(q_ref, v_ref, q, qd)
         self._since_sync_steps += 1
         if self._since_sync_steps > self.p.loss_limit * self._steps_per_cycle:
             self._since_sync_steps = 0
@@ -935,8 +1007,9 @@ class DriveEmulator:
         v = self._ramp_v
         v = v - dv if v > dv else (v + dv if v < -dv else 0.0)
         q_next = self._ramp_q + v * self.dt_s
-        if not self.p.pos_min_rad <= q_next <= self.p.pos_max_rad:  # the demand stops at a limit
-            q_next, v = min(max(q_next, self.p.pos_min_rad), self.p.pos_max_rad), 0.0
+        lo, hi = self._axis_limits()
+        if not lo <= q_next <= hi:  # the demand stops at a limit
+            q_next, v = min(max(q_next, lo), hi), 0.0
         self._ramp_v, self._ramp_q = v, q_next
         tau = self._hold_tau_nm + self._loop(self._ramp_q, v, q, qd)
         if v == 0.0:

@@ -4,7 +4,8 @@ user's own on any python-can bus, paced to wall-clock time.
 The station is what ``hil replay`` builds minus the master: the PyBullet plant (arm, tray, cups)
 and six ``hil.drive.DriveEmulator`` on one ``Link``. The drives come up commissioned for their
 axes from the scenario, as a real drive ships tuned to its motor (``commission``): gains and
-inertia (0x2010-0x2014), rated and maximum torque (0x6076, 0x6072), position limits (0x607D),
+inertia (0x2010-0x2014), rated and maximum torque (0x6076, 0x6072), position limits (0x607D) and
+the joint's velocity limit as the maximum profile velocity (0x607F),
 following-error window and timeout (0x6065/0x6066), quick-stop and fault reactions (0x605A,
 0x605E, 0x6084, 0x6085), the interpolation period (0x60C2, 0x1006) and the communication-loss
 watchdog (0x2020/0x2021). Their axis loop holds the arm from power-up (the holding brake), so a
@@ -58,8 +59,8 @@ from .drive import SYNC_COB_ID, DriveStation
 from .master import DriveSettings
 from .replay import run_figures
 from .runner import NODE_IDS
-from .units import (ACCEL_UNIT_RAD_S2, POSITION_UNIT_RAD, RATED_TORQUE_FRACTION, object_dictionaries,
-                    to_increments)
+from .units import (ACCEL_UNIT_RAD_S2, POSITION_UNIT_RAD, RATED_TORQUE_FRACTION, VELOCITY_UNIT_RAD_S,
+                    object_dictionaries, to_increments)
 
 STEPS_PER_CUP_SAMPLE = 25  # the cups are sampled every 10 ms of plant time, as the runner does
 CHUNK_STEPS = 2_500        # the trace grows in chunks of 1 s of plant time (one chunk's fold: < 0.5 ms)
@@ -119,6 +120,7 @@ def commission(station: DriveStation, scenario, gains: CascadedPDGains, cycle_s:
             (0x6072, None, int(round(1000.0 / RATED_TORQUE_FRACTION))),
             (0x607D, 1, to_increments(model.q_min_rad[j], POSITION_UNIT_RAD)),
             (0x607D, 2, to_increments(model.q_max_rad[j], POSITION_UNIT_RAD)),
+            (0x607F, None, to_increments(scenario.limits.qd_max_rad_s[j], VELOCITY_UNIT_RAD_S, 1, 20_000_000)),
             (0x6065, None, to_increments(settings.following_error_window_rad, POSITION_UNIT_RAD, 0)),
             (0x6066, None, int(settings.following_error_timeout_ms)),
             (0x605A, None, settings.quick_stop_option),

@@ -158,7 +158,7 @@ def test_base_node_402_alone_runs_the_drives(bus):
     station, net, nodes = bus
     assert wait_until(lambda: all(n.nmt.state == "PRE-OPERATIONAL" for n in nodes))  # boot-up heard
     for node in nodes:
-        assert node.sdo[0x1000].raw == 0x00020192 and node.sdo[0x6502].raw == 0x380
+        assert node.sdo[0x1000].raw == 0x00020192 and node.sdo[0x6502].raw == 0x3A5
         configure(node)
     cyclic = Cyclic(net, nodes)
     net.nmt.state = "OPERATIONAL"

@@ -120,8 +120,8 @@ def write(node, index, sub, value):
 
 # --- item 7: value ranges ------------------------------------------------------------------------
 @pytest.mark.parametrize("index, sub, value, code", [
-    (0x6060, None, 99, ABORT_VALUE_RANGE),   # no such mode (0x6502 lists 8, 9, 10)
-    (0x6060, None, 1, ABORT_VALUE_RANGE),
+    (0x6060, None, 99, ABORT_VALUE_RANGE),   # no such mode (0x6502 lists 1, 3, 6, 8, 9, 10)
+    (0x6060, None, 2, ABORT_VALUE_RANGE),
     (0x605A, None, 99, ABORT_VALUE_RANGE),
     (0x605A, None, 3, ABORT_VALUE_RANGE),    # current-limit quick stop: not emulated
     (0x605E, None, 3, ABORT_VALUE_RANGE),

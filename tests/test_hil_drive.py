@@ -34,7 +34,7 @@ def test_base_node_402_walks_every_drive_to_operation_enabled_and_back(rig):
 def test_sdo_reads_and_writes_the_object_dictionary(rig):
     node = rig.master.nodes[2]
     assert node.sdo[0x1000].raw == 0x00020192  # CiA 402 servo drive
-    assert node.sdo[0x6502].raw == 0x380  # CSP, CSV, CST
+    assert node.sdo[0x6502].raw == 0x3A5  # PP, PV, HM, CSP, CSV, CST
     node.sdo[0x6065].raw = 12345
     assert node.sdo[0x6065].raw == 12345
     assert rig.station.by_id[3].p.fe_window_rad == pytest.approx(12345e-6)

@@ -84,10 +84,21 @@ def test_duplicated_frames_change_nothing(scenario, plan, clean):
     rig.close()
 
 
-def test_corrupted_position_faults_the_drive_by_following_error(scenario, plan):
-    """The sign bit of the target position flipped: the demand jumps to the software limit, the
-    following error outlasts 0x6066, the drive faults (EMCY 0x8611), the master stops the rest."""
+def test_corrupted_position_beyond_the_limits_is_refused(scenario, plan):
+    """The sign bit of the target position flipped puts it far beyond 0x607D: the drive refuses
+    it (the demand does not jump to the limit), sends EMCY 0x8612 (reference limit) without a
+    fault, and the master, told by the EMCY, stops every axis."""
     rig = run(scenario, plan, ["corrupt:0x305:0.1-0.12:31"], settle_s=0.5)
+    d = drive(rig, 5)
+    assert d.error_code == 0 and [e["code"] for e in rig.master.emcy if e["node_id"] == 5] == ["0x8612"]
+    assert rig.master.stopping and all(drive(rig, n).sm.state == "SWITCH ON DISABLED" for n in (1, 2, 3, 4, 5, 6))
+    rig.close()
+
+
+def test_corrupted_position_faults_the_drive_by_following_error(scenario, plan):
+    """Bit 20 of the target position flipped (1.05 rad off, within the limits): the following
+    error outlasts 0x6066, the drive faults (EMCY 0x8611), the master stops the rest."""
+    rig = run(scenario, plan, ["corrupt:0x305:0.1-0.12:20"], settle_s=0.5)
     d = drive(rig, 5)
     assert d.sm.state == "FAULT" and d.error_code == 0x8611
     assert any(e["node_id"] == 5 and e["code"] == "0x8611" for e in rig.master.emcy)

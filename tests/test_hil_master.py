@@ -39,7 +39,7 @@ FAULT_CLASSES = {
     "drop": (["drop:0x301,0x401:0.1-0.11"], 1, "EMCY 0x8250"),  # drive 1 loses its setpoints: quick stop
     "delay": (["delay:0x302,0x402:0.1-0.2:4"], 2, "EMCY 0x8250"),  # four cycles late: three missed
     "duplicate": (["duplicate:0x080:0.1-0.1"], None, "EMCY"),  # every drive sees a SYNC twice
-    "corrupt": (["corrupt:0x305:0.1-0.12:31"], 5, "EMCY 0x8611"),  # target sign flipped: following error
+    "corrupt": (["corrupt:0x305:0.1-0.12:31"], 5, "EMCY 0x8612"),  # target sign flipped: refused, 0x607D
     "corrupt-length": (["corrupt-length:0x306,0x406:0.1-0.11"], 6, "EMCY 0x8250"),
     "drive": (["drive:3@0.1"], 3, "EMCY"),
     "bus-off": (["bus-off@0.1"], None, "bus-off"),
@@ -84,7 +84,7 @@ def test_a_quick_stopped_drive_stops_the_others_in_the_same_cycle(scenario, plan
 def test_fault_reaction_active_and_the_emcy_count_not_the_final_fault(scenario, plan, tmp_path):
     """Item 2: the master reacts to the EMCY and FAULT REACTION ACTIVE at the next SYNC, not when
     the fault reaction's ramp ends in FAULT (the following error: 0x605E = 2 ramps first)."""
-    s = replay(scenario, plan, tmp_path, ["corrupt:0x305:0.1-0.12:31"])
+    s = replay(scenario, plan, tmp_path, ["corrupt:0x305:0.1-0.12:20"])  # the target 1.05 rad off
     events = [e for e in s["drive_events"] if e["node_id"] == 5]
     reaction = next(e["t_s"] for e in events if e["what"].endswith("-> FAULT REACTION ACTIVE"))
     fault = next(e["t_s"] for e in events if e["what"].endswith("-> FAULT"))
