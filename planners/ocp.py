@@ -235,9 +235,10 @@ class WaiterOcp:
                 ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-5,
                               "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
                               "warm_start_slack_bound_push": 1e-6})
-            opts = {"ipopt": ipopt, "print_time": False, "iteration_callback": progress, "calc_lam_p": False,
-                    "show_eval_warnings": False,
+            opts = {"ipopt": ipopt, "print_time": False, "calc_lam_p": False, "show_eval_warnings": False,
                     **self.nlp.derivatives}
+            if self.options.progress:  # a call into Python per iteration, ~0.2 ms: only for the bar
+                opts["iteration_callback"] = progress
             self._solvers[key] = (ca.nlpsol(f"waiter_{key}", "ipopt", self.nlp.nlp, opts), progress, wall_s)
         return self._solvers[key][:2]
 
