@@ -16,9 +16,11 @@ What it believes (``FrictionBelief``):
   for without moving (|f_t| / f_z of eq. 18 at its point, from the nominal model along the
   reference) has shown to hold: mu is at least that. The plan asks ``probe_step`` more each
   re-plan, so the first cup to slip does so by a little, and the friction it was asked for then
-  bounds mu from above. From then on the plan keeps the scenario's margin below that bound.
-It falls back safely: a re-plan that fails keeps the last feasible motion (and, after a slip,
-the next one asks for less).
+  bounds mu from above. The plan then asks for what held, and steps down to the scenario's
+  margin below it (a small step at a time, so that each re-plan fits its iteration budget).
+It falls back safely: a re-plan that fails, or that its iteration budget cuts short before it
+meets its bounds, is not played; the motion in force goes on (and an unfinished re-plan's
+iterate is where the next one starts).
 """
 from __future__ import annotations
 
@@ -51,10 +53,13 @@ class MpcConfig:
         n_intervals: shooting intervals of each re-plan over the rest of the motion.
         probe_step: friction demand |f_t| / f_z added per re-plan until a cup slips.
         slip_threshold_m: a cup that moved this far on the tray within two periods slips, m (a
-            sticking cup creeps some 0.03 mm/s in the plant; a slipping one accelerates).
-        max_iter: IPOPT iterations per re-plan (a fixed budget: the result does not depend on
-            the host's speed). A re-plan cut short by it is taken when its rows break their
-            bounds by at most ``accept_violation`` (real-time iterations).
+            sticking cup creeps some 0.03 mm/s in the plant, 2.4 um in two periods; a slipping
+            one accelerates).
+        max_iter: IPOPT iterations per re-plan, a fixed budget that keeps a re-plan within its
+            period (some 6 ms each at n = 30 here, plus 6 ms) and the result independent of the
+            host's speed. A re-plan cut short by it is taken when its rows break their bounds by
+            at most ``accept_violation`` (real-time iterations); otherwise the motion in force
+            goes on and the next re-plan carries on from the unfinished one's iterate.
         accept_violation: the largest row violation of a truncated re-plan that is still used (the
             rows are ratios to their limits, the cones in units of g).
         min_remaining_s: no re-plan once less than this is left of the motion, s.
@@ -63,25 +68,30 @@ class MpcConfig:
             grid between them (at 30 intervals a cone overshoots by a few per cent between nodes).
         credit_delay_s: a demand counts as having held only this long after it was asked for,
             when no cup has slipped meanwhile (a slip shows some tens of ms late).
+        back_off_step: after a slip, the demand drops by this much per re-plan from what held
+            to the margin below it (``FrictionBelief.demand``).
     """
 
-    period_s: float = 0.05
+    period_s: float = 0.04
     n_intervals: int = 30
     probe_step: float = 0.0075
-    slip_threshold_m: float = 3e-5
-    max_iter: int = 40
+    slip_threshold_m: float = 1.5e-5
+    max_iter: int = 4
     accept_violation: float = 1e-3
     tol: float = 1e-4
     min_remaining_s: float = 0.15
     funnel_nodes: int = 1
     cone_tightening: float = 0.985
     credit_delay_s: float = 0.05
+    back_off_step: float = 0.01
 
     def __post_init__(self):
         checks = (("period_s", self.period_s > 0), ("n_intervals", 2 <= self.n_intervals <= 1000),
                   ("probe_step", self.probe_step >= 0), ("slip_threshold_m", self.slip_threshold_m > 0),
                   ("max_iter", self.max_iter >= 1), ("min_remaining_s", self.min_remaining_s >= 0),
-                  ("funnel_nodes", self.funnel_nodes >= 0))
+                  ("funnel_nodes", self.funnel_nodes >= 0), ("back_off_step", self.back_off_step > 0),
+                  ("accept_violation", self.accept_violation >= 0),
+                  ("cone_tightening", 0 < self.cone_tightening <= 1), ("credit_delay_s", self.credit_delay_s >= 0))
         for name, ok in checks:
             if not ok:
                 raise MpcError(f"MpcConfig.{name} is out of range: {getattr(self, name)!r}")
@@ -104,23 +114,31 @@ class FrictionBelief:
     asked: float = 0.0
     held: float = 0.0
     slipped_cup: int | None = None
+    backed_off: float | None = None
 
-    def demand(self, margin: float, probe_step: float) -> float:
-        """|f_t| / f_z the next plan may ask for: margin below what held once a cup slipped, else a
-        probe step above what was asked, between the range's low end and its high end (with margin)."""
-        if self.slipped_cup is not None:  # what the cups showed outranks the range
-            return margin * (min(self.high, self.held) if self.held > 0 else self.high)
-        return float(np.clip(max(self.asked, margin * self.low) + probe_step, margin * self.low, margin * self.high))
+    def demand(self, margin: float, probe_step: float, back_off_step: float) -> float:
+        """|f_t| / f_z the next plan may ask for. Before a slip: a probe step above what was asked,
+        between the range's low end and its high end (with margin). Once a cup slipped, what the cups
+        showed outranks the range: the first plan after asks for what held, and each next one
+        ``back_off_step`` less, down to the margin below it (a small step re-plans in a few iterations)."""
+        if self.slipped_cup is None:
+            return float(np.clip(max(self.asked, margin * self.low) + probe_step, margin * self.low,
+                                 margin * self.high))
+        bound = min(self.high, self.held) if self.held > 0 else self.high
+        self.backed_off = bound if self.backed_off is None else max(margin * bound, self.backed_off - back_off_step)
+        return self.backed_off
 
 
 @dataclass
 class Motion:
-    """A plan from ``t0_s`` on: node times relative to t0, chain states and jerks."""
+    """A plan from ``t0_s`` on: node times relative to t0, chain states and jerks, and the largest
+    violation of its rows' bounds."""
 
     t0_s: float
     t_nodes: np.ndarray
     x_nodes: np.ndarray
     u: np.ndarray
+    violation: float = 0.0
 
     @property
     def end_s(self) -> float:
@@ -142,6 +160,8 @@ class ReplanLog:
     solve_s: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
     failed: int = 0
+    unfinished: int = 0
+    played_violations: list = field(default_factory=list)  # of each re-planned motion put in force
     initial_s: float = float("nan")
 
 
@@ -192,6 +212,7 @@ class MpcPolicy:
         self._recent = []  # (t, per-cup demand, cup offsets) over the last two periods
         self._set_cup_points(self.offsets0)
         self.ocp.last = None
+        self._draft = None  # (Motion, solve) of a re-plan its budget cut short, carried on by the next
         start = time.perf_counter()
         # the motions in force one after another, each from its t0_s on (a re-plan's from one period later)
         self.segments = [self._first_plan(_chain_state(obs))]
@@ -210,7 +231,7 @@ class MpcPolicy:
     def _first_plan(self, x0: np.ndarray) -> Motion:
         """The motion from the observed rest state x0, at the first demand: a cold solve from
         TOPP-RA's level tray."""
-        mu = self.belief.demand(self.margin, self.config.probe_step) / self.margin
+        mu = self.belief.demand(self.margin, self.config.probe_step, self.config.back_off_step) / self.margin
         self.ocp.start_state = x0
         if self._guess is None:
             try:
@@ -225,7 +246,7 @@ class MpcPolicy:
 
     def _motion_from_solution(self, t0_s: float) -> Motion:
         t_nodes, x_nodes, u = self.ocp.unpack(self.ocp.last["w"])
-        return Motion(t0_s, t_nodes, x_nodes, u)
+        return Motion(t0_s, t_nodes, x_nodes, u, self.ocp.last["violation"])
 
     # --- the loop -------------------------------------------------------------------------
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -282,41 +303,46 @@ class MpcPolicy:
 
     def _replan(self, t_switch: float) -> None:
         """Re-plan from the state the latest motion (the one in force at t_switch) reaches there;
-        keep that motion if the re-plan fails."""
+        keep that motion if the re-plan fails. A re-plan that its iteration budget cut short
+        before it was good enough is carried on by the next one (from its iterate)."""
         if self.segments[-1].end_s - t_switch < self.config.min_remaining_s:
             return
         x0 = self.segments[-1].state(t_switch)[0]
-        mu = self.belief.demand(self.margin, self.config.probe_step) / self.margin
+        mu = self.belief.demand(self.margin, self.config.probe_step, self.config.back_off_step) / self.margin
         self.ocp.start_state = x0
-        w0, lam = self._shifted_guess(t_switch)
-        kept = self.ocp.last
+        source = self._draft or (self.segments[-1], self.ocp.last)
+        w0, lam = self._shifted_guess(t_switch, *source)
+        kept, self._draft = self.ocp.last, None
         start = time.perf_counter()
         try:
             report = self.ocp.solve(mu, w0, lam, desc="MPC")
         except WaiterError:
             report = None
         self.log.solve_s.append(time.perf_counter() - start)
+        self.log.iterations.append(report.iterations if report is not None else 0)
         truncated = report is not None and report.status == "Maximum_Iterations_Exceeded"
-        usable = report is not None and (report.success or (
-            truncated and self.ocp.last["violation"] <= self.config.accept_violation))
-        if not usable:
-            self.log.failed += 1
-            self.ocp.last = kept
+        if report is not None and (report.success or (
+                truncated and self.ocp.last["violation"] <= self.config.accept_violation)):
+            self.segments.append(self._motion_from_solution(t_switch))
+            self.log.played_violations.append(self.segments[-1].violation)
             return
-        self.log.iterations.append(report.iterations)
-        self.segments.append(self._motion_from_solution(t_switch))
+        if truncated:
+            self.log.unfinished += 1
+            self._draft = (self._motion_from_solution(t_switch), self.ocp.last)
+        else:
+            self.log.failed += 1
+        self.ocp.last = kept
 
-    def _shifted_guess(self, t_switch: float):
-        """The warm start: the latest motion from t_switch to its end on the new node grid, and
-        the last solve's multipliers moved to the same times (each node's and interval's, scaled
-        by the intervals' length: a node stands for its share of the motion)."""
-        n, nlp, m = self.ocp.n, self.ocp.nlp, self.segments[-1]
+    def _shifted_guess(self, t_switch: float, m: Motion, last: dict | None):
+        """The warm start: motion m from t_switch to its end on the new node grid, and the
+        multipliers of the solve ``last`` it came from moved to the same times (each node's and
+        interval's, scaled by the intervals' length: a node stands for its share of the motion)."""
+        n, nlp = self.ocp.n, self.ocp.nlp
         T = max(m.end_s - t_switch, self.config.min_remaining_s)
         tau = np.linspace(0.0, T, n + 1)
         X = m.state(t_switch + tau)
         U = m.jerk(t_switch + 0.5 * (tau[:-1] + tau[1:]))
         w0 = nlp.pack(T, X.T, U.T)
-        last = self.ocp.last
         if last is None:
             return w0, None
         dt_old = m.t_nodes[-1] / n
@@ -342,6 +368,7 @@ class MpcPolicy:
         return {"period_s": period, "n_intervals": self.config.n_intervals, "replans": int(solve.size),
                 "solve_p50_s": pct(50), "solve_p99_s": pct(99), "solve_max_s": float(solve.max(initial=0.0)),
                 "late": int(np.sum(solve > period)), "failed": self.log.failed,
+                "unfinished": self.log.unfinished,
                 "iterations_mean": float(np.mean(self.log.iterations)) if self.log.iterations else float("nan"),
                 "initial_plan_s": self.log.initial_s,
                 "belief": {"mu_low": self.belief.low, "mu_high": self.belief.high, "asked": self.belief.asked,

@@ -74,9 +74,22 @@ def test_an_mpc_episode_repeats_exactly(scenario, slick, mpc_run):
     assert np.array_equal(actions, mpc_run[2])
 
 
+def test_a_replan_its_budget_cuts_short_is_never_played(scenario, slick):
+    """Two IPOPT iterations per re-plan leave most re-plans unfinished: the motion in force goes on,
+    the next re-plan carries on from the iterate, and the cups still stay put."""
+    policy = MpcPolicy(scenario, 0.01, MpcConfig(max_iter=2))
+    info, _, slip = play(slick, policy)
+    stats = policy.replan_stats()
+    assert stats["unfinished"] > stats["replans"] // 2 and stats["failed"] == 0
+    assert info["is_success"] and slip < 1e-3
+    assert 0 < len(policy.log.played_violations) and max(policy.log.played_violations) <= MpcConfig().accept_violation
+
+
 @pytest.mark.parametrize("kwargs, match", [({"period_s": 0.0}, "MpcConfig.period_s"),
                                            ({"n_intervals": 1}, "MpcConfig.n_intervals"),
-                                           ({"slip_threshold_m": -1.0}, "MpcConfig.slip_threshold_m")])
+                                           ({"slip_threshold_m": -1.0}, "MpcConfig.slip_threshold_m"),
+                                           ({"back_off_step": 0.0}, "MpcConfig.back_off_step"),
+                                           ({"cone_tightening": 1.5}, "MpcConfig.cone_tightening")])
 def test_bad_mpc_settings_are_one_line(kwargs, match):
     with pytest.raises(MpcError, match=match):
         MpcConfig(**kwargs)
