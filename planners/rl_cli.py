@@ -68,8 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--families", default="paper,randomized",
                    help="comma-separated scenario families: paper, randomized, uncertain (default paper,randomized)")
     p.add_argument("--methods", default=None,
-                   help="comma-separated subset of planner,planner-robust,oracle,toppra,rl,rl-residual,naive "
-                        "(default all)")
+                   help="comma-separated subset of planner,planner-robust,oracle,mpc,toppra,rl,rl-residual,"
+                        "naive (default all)")
     _ray_arguments(p, "each episode")
     p.set_defaults(func=cmd_bench)
 

@@ -221,3 +221,7 @@ def test_uncertain_bench_rows_and_what_each_method_knew(tmp_path):
     truth = json.loads((tmp_path / "variants" / "uncertain_000_truth.json").read_text())
     drawn = json.loads((tmp_path / "bench.json").read_text())["variants"][0]
     assert truth["cups"]["mu"] == drawn["true_mu"] and np.allclose(truth["cups"]["offsets_m"], drawn["cup_shift_m"])
+
+
+def test_the_bench_help_names_every_method():
+    assert ",".join(METHODS) in waiter("bench", "--help").stdout
