@@ -224,4 +224,4 @@ def test_uncertain_bench_rows_and_what_each_method_knew(tmp_path):
 
 
 def test_the_bench_help_names_every_method():
-    assert ",".join(METHODS) in waiter("bench", "--help").stdout
+    assert ",".join(METHODS) in "".join(waiter("bench", "--help").stdout.split())  # argparse wraps at hyphens
