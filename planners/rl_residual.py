@@ -371,7 +371,8 @@ class WaiterResidualEnv(gym.Env):
         scenario = str(scenario or PAPER_SCENARIO)
         self.nominal = load_scenario(scenario)
         self.env = gym.make("waiter_env:waiter_env/Waiter-v0", scenario=scenario, action_mode="jerk",
-                            render_mode=render_mode, config=EnvConfig(max_episode_s=self.cfg.max_steps * 0.01))
+                            render_mode=render_mode, config=EnvConfig(max_episode_s=self.cfg.max_steps * 0.01),
+                            max_episode_steps=-1)  # it truncates itself at max_steps
         self.dt = self.env.unwrapped.control_dt_s
         self.randomize = RandomizeConfig()
         self._paper = None
@@ -439,7 +440,8 @@ class WaiterResidualEnv(gym.Env):
 
 
 if RESIDUAL_ENV_ID not in gym.registry:
-    gym.register(id=RESIDUAL_ENV_ID, entry_point="planners.rl_residual:WaiterResidualEnv")
+    gym.register(id=RESIDUAL_ENV_ID, entry_point="planners.rl_residual:WaiterResidualEnv",
+                 max_episode_steps=ResidualConfig().max_steps)
 
 
 # --- the trained policy in WaiterEnv -------------------------------------------------------

@@ -256,3 +256,47 @@ def test_sb3_subproc_vec_env_with_forkserver_from_the_module_id():
         assert not np.array_equal(obs[0], obs[1])  # seeds 3 and 4: different start noise
     finally:
         venv.close()
+
+
+# --- 6. Gymnasium's own wrappers ----------------------------------------------------------------
+@pytest.mark.parametrize("env_id", waiter_env.ENV_IDS)
+def test_gymnasiums_time_wrappers_read_the_ids_step_limit(env_id):
+    """The ids register max_episode_steps, so gym.make adds TimeLimit, and TimeAwareObservation
+    (which needs the limit) steps and counts time as the env does."""
+    env = gym.wrappers.TimeAwareObservation(gym.make(env_id, max_episode_steps=3))
+    try:
+        assert env.spec.max_episode_steps == 3 and gym.make(env_id).spec.max_episode_steps == 1000
+        obs, _ = env.reset(seed=0)
+        assert env.observation_space.contains(obs) and obs[-1] == 0
+        for k in range(3):
+            obs, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+            assert obs[-1] == k + 1 and not term and trunc == (k == 2)  # truncated by TimeLimit's 3 steps
+        env = gym.wrappers.NormalizeObservation(gym.wrappers.RecordEpisodeStatistics(env))
+        env.reset(seed=1)
+        env.step(np.zeros(env.action_space.shape, np.float32))
+    finally:
+        env.close()
+
+
+def test_an_async_vector_env_from_the_id():
+    venv = gym.make_vec(waiter_env.ENV_ID, num_envs=2, vectorization_mode="async")
+    try:
+        obs, _ = venv.reset(seed=5)
+        obs, rewards, term, trunc, _ = venv.step(np.zeros((2, 4), np.float32))
+        assert obs.shape[0] == 2 and not (term.any() or trunc.any()) and not np.array_equal(obs[0], obs[1])
+    finally:
+        venv.close()
+
+
+def test_an_env_collected_unclosed_leaves_no_resource_warning(scenario):
+    import gc
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = gym.make(waiter_env.ENV_ID)
+        env.reset(seed=0)
+        folder = env.unwrapped.backend.plant._urdf_file.parent
+        del env
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]
+    assert not folder.exists()  # the plant's temporary URDF folder went with it

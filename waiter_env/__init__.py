@@ -10,9 +10,12 @@ Importing it registers the Gymnasium environments (``waiter_env.env.waiter``, do
 
 A fresh interpreter (a forkserver or spawn worker of SB3's ``SubprocVecEnv``) knows the ids only
 after importing this package: make them as ``"waiter_env:waiter_env/Waiter-v0"``, whose
-``waiter_env:`` prefix makes Gymnasium import it first. Each env truncates itself after
-``EnvConfig.max_episode_s`` (``MAX_EPISODE_S``, whatever the control step), so the ids carry no
-``max_episode_steps``.
+``waiter_env:`` prefix makes Gymnasium import it first. The ids register
+``max_episode_steps`` (``MAX_EPISODE_STEPS``: ``MAX_EPISODE_S`` at the default 10 ms control
+step), so that ``gym.make`` adds Gymnasium's ``TimeLimit`` and its wrappers that read the limit
+(``TimeAwareObservation``) work as on Gymnasium's own envs. The env also truncates itself after
+``EnvConfig.max_episode_s``; with another ``control_dt_s``, pass
+``max_episode_steps=round(10 / control_dt_s)`` to ``gym.make`` as well.
 """
 import gymnasium as _gym
 
@@ -33,7 +36,7 @@ _KWARGS = {ENV_ID: {},
 
 for _id, _kwargs in _KWARGS.items():
     if _id not in _gym.registry:
-        _gym.register(id=_id, entry_point=_ENTRY_POINT, kwargs=_kwargs)
+        _gym.register(id=_id, entry_point=_ENTRY_POINT, kwargs=_kwargs, max_episode_steps=MAX_EPISODE_STEPS)
 
 __all__ = ["ENV_ID", "ENV_IDS", "MAX_EPISODE_S", "PAPER_SCENARIO", "RANDOMIZED_ENV_ID", "TORQUE_ENV_ID",
            "Scenario", "load_scenario"]

@@ -25,7 +25,9 @@ without the chatter an explicit sign() torque has at 400 us.
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import tempfile
+import weakref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -159,8 +161,10 @@ class Plant:
         self.dt_s = scenario.plant.dt_s
         self.tau_max_nm = np.array(scenario.limits.tau_max_nm, float)
         self.cup_rotation = config.cup_rotation or scenario.plant.cup_rotation
-        self._folder = tempfile.TemporaryDirectory(prefix="waiter_plant_")
-        self._urdf_file = Path(self._folder.name) / "plant.urdf"
+        folder = tempfile.mkdtemp(prefix="waiter_plant_")
+        # removed on close, or quietly when the plant is collected unclosed (no ResourceWarning)
+        self._remove_folder = weakref.finalize(self, shutil.rmtree, folder, ignore_errors=True)
+        self._urdf_file = Path(folder) / "plant.urdf"
         self._written_text: str | None = None
         self._use_world(scenario)
         self._rng = np.random.default_rng(0)
@@ -426,7 +430,7 @@ class Plant:
         if self.client is not None:
             self.client.disconnect()
             self.client = None
-        self._folder.cleanup()
+        self._remove_folder()
 
     def __enter__(self) -> "Plant":
         return self
