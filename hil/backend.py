@@ -31,17 +31,18 @@ class HilBackend:
         scenario: the scenario.
         gains: the drives' cascaded PD gains (default: ``control.default_gains`` at q0).
         q0: (6,) start joints rad (default: the path start with a level tray).
-        gui, with_cups, noise, solver_iterations, cup_rotation: plant options.
+        gui, with_cups, noise, solver_iterations, cup_rotation, visual_shapes: plant options.
         hil: the HIL configuration (bus, cycle, drive settings, faults).
     """
 
     def __init__(self, scenario, gains=None, q0=None, gui: bool = False, with_cups: bool = True,
                  noise: MeasurementNoise | None = None, solver_iterations: int = 50, hil: HilConfig | None = None,
-                 cup_rotation: bool = False):
+                 cup_rotation: bool = False, visual_shapes: bool = True):
         self.scenario = scenario
         self.config = hil or HilConfig()
         self.plant = Plant(scenario, PlantConfig(gui=gui, with_cups=with_cups, noise=noise,
-                                                 solver_iterations=solver_iterations, cup_rotation=cup_rotation), q0)
+                                                 solver_iterations=solver_iterations, cup_rotation=cup_rotation,
+                                                 visual_shapes=visual_shapes), q0)
         self.dt_s = self.plant.dt_s
         self.n_cups = self.plant.cups.count
         model = scenario.robot_model(friction=False)

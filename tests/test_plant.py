@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from waiter_env.errors import BackendError
 from waiter_env.plant.simulation import MeasurementNoise, Plant, PlantConfig, _matrix_from_quat, default_start
 
 
@@ -113,6 +114,22 @@ def test_same_seed_same_torques_bit_identical(scenario, model, rng):
         moved = np.abs(plant.q - q0).max()
     assert moved > 1e-3  # the torques really moved the arm
     assert np.array_equal(first, second)
+
+
+def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render(scenario, model, rng):
+    """Visual shapes only draw: a plant built without them (the env with no render_mode) resets
+    faster and moves the arm and the cups exactly as one with them."""
+    g = model.gravity_torque(default_start(scenario))
+    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    runs = []
+    for visual in (True, False):
+        with Plant(scenario, PlantConfig(visual_shapes=visual)) as plant:
+            runs.append(run_torques(plant, 3, taus))
+            q_moved = np.abs(plant.q - plant.q0).max()
+    assert q_moved > 1e-3 and np.array_equal(*runs)
+    with Plant(scenario, PlantConfig(visual_shapes=False)) as plant:
+        with pytest.raises(BackendError, match=r"built with PlantConfig\(visual_shapes=False\)"):
+            plant.render()
 
 
 def test_torques_saturate_at_table_3(scenario):

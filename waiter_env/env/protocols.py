@@ -16,7 +16,8 @@ Contract (every array in SI units, joints in URDF order):
 
 - ``cls(scenario, **options)`` builds a backend. Options every backend accepts (and may ignore):
   ``gains`` (``waiter_env.control.CascadedPDGains`` or None for the defaults), ``q0`` (6,) rad,
-  ``gui`` (bool), ``with_cups`` (bool), ``noise`` (``waiter_env.plant.simulation.MeasurementNoise`` or None).
+  ``gui`` (bool), ``with_cups`` (bool), ``noise`` (``waiter_env.plant.simulation.MeasurementNoise`` or None),
+  ``visual_shapes`` (bool: False when nothing will be drawn; WaiterEnv passes it when it has no render_mode).
 - ``dt_s``: the inner loop period, 400 us. ``n_cups``: number of cups.
 - ``reset(seed=None, q0=None)``: back to rest at q0 (default: the last q0) with the cups in their
   start positions; bit-exact for a backend that is deterministic.

@@ -219,7 +219,7 @@ class WaiterEnv(gym.Env):
         self.path = self.scenario.wrist_path()
         self.q_start = default_start(self.scenario)
         options = {"gains": self.config.gains, "q0": self.q_start, "gui": render_mode == "human",
-                   **(backend_options or {})}
+                   "visual_shapes": render_mode is not None, **(backend_options or {})}
         self.backend = make_backend(backend, self.scenario, **options)
         if self.config.randomize is not None and not hasattr(self.backend, "set_world"):
             raise EnvError(f"backend {backend!r} cannot change the world per episode: EnvConfig.randomize needs 'sim'")

@@ -32,16 +32,16 @@ class SimBackend:
         scenario: the scenario the plant is built from.
         gains: feedback gains (default: ``control.default_gains`` at q0).
         q0: (6,) start joints rad (default: the path start with a level tray).
-        gui, with_cups, noise, solver_iterations, cup_rotation: ``PlantConfig`` options.
+        gui, with_cups, noise, solver_iterations, cup_rotation, visual_shapes: ``PlantConfig`` options.
     """
 
     def __init__(self, scenario: Scenario, gains: CascadedPDGains | None = None, q0=None,
                  gui: bool = False, with_cups: bool = True, noise: MeasurementNoise | None = None,
-                 solver_iterations: int = 50, cup_rotation: bool = False):
+                 solver_iterations: int = 50, cup_rotation: bool = False, visual_shapes: bool = True):
         if gui:
             require_display()
         config = PlantConfig(gui=gui, with_cups=with_cups, noise=noise, solver_iterations=solver_iterations,
-                             cup_rotation=cup_rotation)
+                             cup_rotation=cup_rotation, visual_shapes=visual_shapes)
         self.plant = Plant(scenario, config, q0)
         self.dt_s = self.plant.dt_s
         self.n_cups = self.plant.cups.count

@@ -36,6 +36,7 @@ import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
 from ..console import c_stdout_silenced
+from ..errors import BackendError
 from ..robot.truth import TruthSpec
 from ..scenario import Scenario
 from . import cups
@@ -81,6 +82,8 @@ class PlantConfig:
         solver_iterations: PyBullet's constraint-solver iterations per step.
         cup_rotation: let the cups tip and spin too (``waiter_env.plant.cups``; the step then costs about
             4.5 times as much); ``[plant] cup_rotation`` in the scenario does the same.
+        visual_shapes: load the URDF's visual shapes, which only ``render`` and the GUI draw; without
+            them a reset costs some 4 ms less and the physics is bit-identical.
     """
 
     gui: bool = False
@@ -88,6 +91,7 @@ class PlantConfig:
     noise: MeasurementNoise | None = None
     solver_iterations: int = 50
     cup_rotation: bool = False
+    visual_shapes: bool = True
 
 
 @dataclass(frozen=True)
@@ -216,6 +220,8 @@ class Plant:
         """The true robot (``Scenario.plant_urdf_text``: the URDF with [truth] applied), with the
         cups appended under the tray when the plant has cups."""
         flags = pb.URDF_USE_INERTIA_FROM_FILE
+        if not (self.config.visual_shapes or self.config.gui):
+            flags |= pb.URDF_IGNORE_VISUAL_SHAPES
         if self.config.with_cups:
             flags |= pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
         text = self._load_text
@@ -415,6 +421,9 @@ class Plant:
             depth: also return the depth buffer (height, width) float, on the scale of
                 ``Camera.project``'s depth.
         """
+        if not (self.config.visual_shapes or self.config.gui):
+            raise BackendError("Plant.render needs the visual shapes: this plant was built with "
+                             "PlantConfig(visual_shapes=False)")
         camera = camera or Camera()
         if target is not None or distance is not None:
             camera = replace(camera, target_m=tuple(camera.target_m if target is None else map(float, target)),
