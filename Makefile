@@ -1,4 +1,4 @@
-# make test: create .venv if missing, install the project with its extras rl, test, lint and cluster at the
+# make test: create .venv if missing, install the project with its extras rl, test, lint, cluster and zoo at the
 # versions of constraints.txt, run pytest.
 # make demo: the same set-up, then the main job (`waiter demo`).
 PYTHON ?= python3
@@ -13,8 +13,8 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q --upgrade pip
 	# torch first and pinned: 2.13.0's CPU build lies on this machine's disk
 	$(PY) -m pip install -q -c constraints.txt "torch==2.13.0"
-	# exact versions from constraints.txt; the extras: rl (torch, SB3), test, lint (ruff), cluster (Ray)
-	$(PY) -m pip install -q -c constraints.txt -e ".[test,rl,lint,cluster]"
+	# exact versions from constraints.txt; the extras: rl (torch, SB3), test, lint (ruff), cluster (Ray), zoo (rl-zoo3)
+	$(PY) -m pip install -q -c constraints.txt -e ".[test,rl,lint,cluster,zoo]"
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -376,11 +376,12 @@ def grid_configs(path: str | Path, **overrides) -> dict:
     ``waiter train --hyperparams`` reads it (``planners.rl.config_from_hyperparams``), where any value,
     also under env_kwargs, may be Ray Tune's ``{grid_search: [v1, v2, ...]}``::
 
-        planners.rl_residual:WaiterResidual-v0:
+        WaiterResidual-v0:
           n_timesteps: !!float 1e5
           learning_rate: {grid_search: [1.0e-4, 3.0e-4]}
           env_kwargs:
-            time_cost_per_s: {grid_search: [2.0, 3.0]}
+            config:
+              time_cost_per_s: {grid_search: [2.0, 3.0]}
 
     Returns {label: TrainConfig}, label "learning_rate=0.0001,time_cost_per_s=2" (one per
     combination); every point is validated here, before Ray starts. ``overrides`` as there.

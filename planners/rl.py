@@ -65,6 +65,7 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 SHIPPED_POLICY = ASSETS / "ppo_waiter.zip"  # the from-scratch PPO
 SHIPPED_RESIDUAL_POLICY = ASSETS / "residual_ppo_waiter.zip"
 SHIPPED_HYPERPARAMS = ASSETS / "residual_ppo.yml"
+SHIPPED_SCRATCH_HYPERPARAMS = ASSETS / "scratch_ppo.yml"
 EPISODE_S = 4.0  # Waiter-v0's time limit, for the time observation's scale
 
 
@@ -197,18 +198,25 @@ class TrainResult:
     files: dict = field(default_factory=dict)
 
 
-# --- hyperparameters (rl-zoo3 style YAML) --------------------------------------------------
+# --- hyperparameters (RL Baselines3 Zoo's YAML) ---------------------------------------------
 YAML_KEYS = {"n_timesteps": "total_steps", "n_envs": "n_envs", "n_steps": "n_steps", "batch_size": "batch_size",
              "n_epochs": "n_epochs", "gamma": "gamma", "gae_lambda": "gae_lambda", "learning_rate": "learning_rate",
              "ent_coef": "ent_coef", "clip_range": "clip_range", "seed": "seed", "algo": "algo"}
+# the YAML's key: rl-zoo3's plain id (registered by importing waiter_env and planners) or the module form
+YAML_ENV_IDS = {"waiter_env/Waiter-v0": "scratch", ENV_IDS["scratch"]: "scratch",
+                "WaiterResidual-v0": "residual", ENV_IDS["residual"]: "residual"}
+SCRATCH_WRAPPER = "planners.rl.scratch_wrapper"
 
 
 def config_from_hyperparams(path: str | Path, **overrides) -> TrainConfig:
-    """A TrainConfig from an rl-zoo3-style YAML: one top-level key, the env id (it picks the method),
-    with n_timesteps, n_envs, policy ("MlpPolicy"), n_steps, batch_size, n_epochs, gamma,
-    gae_lambda, learning_rate, ent_coef, clip_range, policy_kwargs ("dict(log_std_init=..,
-    net_arch=dict(pi=[..], vf=[..]))") and env_kwargs (ResidualConfig fields for the residual
-    method, ``failure_penalty`` for scratch). ``overrides``: TrainConfig fields (None: keep)."""
+    """A TrainConfig from a YAML in RL Baselines3 Zoo's layout (``planners/assets/*.yml``), the file
+    ``python -m rl_zoo3.train -conf FILE`` reads too: one top-level key, the env id (it picks the
+    method), with n_timesteps, n_envs, policy ("MlpPolicy"), normalize (false), n_steps,
+    batch_size, n_epochs, gamma, gae_lambda, learning_rate, ent_coef, clip_range, policy_kwargs
+    ("dict(log_std_init=.., net_arch=dict(pi=[..], vf=[..]))") and env_kwargs, the env's
+    constructor arguments: ``config`` (ResidualConfig's fields) for WaiterResidual-v0;
+    ``action_mode: jerk`` and ``config: {reward: {failure_penalty: ..}}`` with ``env_wrapper:
+    planners.rl.scratch_wrapper`` for Waiter-v0. ``overrides``: TrainConfig fields (None: keep)."""
     import yaml
 
     path = Path(path)
@@ -219,43 +227,71 @@ def config_from_hyperparams(path: str | Path, **overrides) -> TrainConfig:
     if not isinstance(doc, dict) or len(doc) != 1:
         raise TrainingError(f"{path}: expected one env id as the top-level key, got {list(doc or {})}")
     (env_id, hp), = doc.items()
-    method = next((m for m, i in ENV_IDS.items() if i == env_id), None)
+    method = YAML_ENV_IDS.get(env_id)
     if method is None:
-        raise TrainingError(f"{path}: unknown env id {env_id!r} (known: {', '.join(ENV_IDS.values())})")
+        raise TrainingError(f"{path}: unknown env id {env_id!r} (known: {', '.join(YAML_ENV_IDS)})")
     hp = dict(hp or {})
     values: dict = {"method": method}
     if hp.pop("policy", "MlpPolicy") != "MlpPolicy":
         raise TrainingError(f"{path}: policy must be MlpPolicy")
+    if hp.pop("normalize", False) not in (False, "false"):
+        raise TrainingError(f"{path}: normalize: true is rl_zoo3.train's (VecNormalize); waiter train and the bench "
+                            f"play policies on the env's own observations, so it takes normalize: false")
+    wrapper = hp.pop("env_wrapper", None)
+    if wrapper != (SCRATCH_WRAPPER if method == "scratch" else None):
+        raise TrainingError(f"{path}: env_wrapper must be {SCRATCH_WRAPPER if method == 'scratch' else 'absent'} "
+                            f"for {env_id}, got {wrapper!r}")
     for key, name in YAML_KEYS.items():
         if key in hp:
             value = hp.pop(key)
             kind = {f.name: f.type for f in fields(TrainConfig)}[name]
             values[name] = int(value) if kind == "int" else float(value) if kind == "float" else value
-    kwargs = hp.pop("policy_kwargs", None)
-    if kwargs is not None:
-        if isinstance(kwargs, str):  # rl-zoo3 writes them as a Python expression of dicts and lists
-            kwargs = eval(kwargs, {"__builtins__": {}}, {"dict": dict})
-        if "log_std_init" in kwargs:
-            values["log_std_init"] = float(kwargs.pop("log_std_init"))
-        arch = kwargs.pop("net_arch", None)
-        if arch is not None:
-            values["net_arch"] = tuple(arch["pi"] if isinstance(arch, dict) else arch)
-        if kwargs:
-            raise TrainingError(f"{path}: unsupported policy_kwargs {sorted(kwargs)}")
-    env_kwargs = dict(hp.pop("env_kwargs", None) or {})
-    if method == "residual":
-        try:
-            values["residual"] = ResidualConfig(**env_kwargs)
-        except (TypeError, ValueError) as exc:
-            raise TrainingError(f"{path}: env_kwargs: {exc}") from None
-    elif env_kwargs:
-        values["failure_penalty"] = float(env_kwargs.pop("failure_penalty", 100.0))
-        if env_kwargs:
-            raise TrainingError(f"{path}: unsupported env_kwargs {sorted(env_kwargs)}")
+    values.update(_policy_kwargs(path, hp.pop("policy_kwargs", None)))
+    values.update(_env_kwargs(path, method, dict(hp.pop("env_kwargs", None) or {})))
     if hp:
         raise TrainingError(f"{path}: unsupported keys {sorted(hp)}")
     values.update({k: v for k, v in overrides.items() if v is not None})
     return TrainConfig(**values)
+
+
+def _policy_kwargs(path: Path, kwargs) -> dict:
+    """TrainConfig values of rl-zoo3's policy_kwargs (a Python expression of dicts and lists)."""
+    if kwargs is None:
+        return {}
+    if isinstance(kwargs, str):
+        kwargs = eval(kwargs, {"__builtins__": {}}, {"dict": dict})
+    kwargs, values = dict(kwargs), {}
+    if "log_std_init" in kwargs:
+        values["log_std_init"] = float(kwargs.pop("log_std_init"))
+    arch = kwargs.pop("net_arch", None)
+    if arch is not None:
+        values["net_arch"] = tuple(arch["pi"] if isinstance(arch, dict) else arch)
+    if kwargs:
+        raise TrainingError(f"{path}: unsupported policy_kwargs {sorted(kwargs)}")
+    return values
+
+
+def _env_kwargs(path: Path, method: str, env_kwargs: dict) -> dict:
+    """TrainConfig values of the env's constructor arguments (``config_from_hyperparams``)."""
+    config = env_kwargs.pop("config", None) or {}
+    values: dict = {}
+    if method == "residual":
+        try:
+            values["residual"] = ResidualConfig.from_dict(dict(config))
+        except (TypeError, ValueError) as exc:
+            raise TrainingError(f"{path}: env_kwargs: {exc}") from None
+    else:
+        if env_kwargs.pop("action_mode", "jerk") != "jerk":
+            raise TrainingError(f"{path}: env_kwargs: the scratch method trains Waiter-v0's jerk action_mode")
+        config = dict(config)
+        reward = dict(config.pop("reward", None) or {})
+        if "failure_penalty" in reward:
+            values["failure_penalty"] = float(reward.pop("failure_penalty"))
+        if config or reward:
+            raise TrainingError(f"{path}: env_kwargs: unsupported config {sorted(config) + sorted(reward)}")
+    if env_kwargs:
+        raise TrainingError(f"{path}: unsupported env_kwargs {sorted(env_kwargs)}")
+    return values
 
 
 # --- observations of the scratch method ----------------------------------------------------

@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "or from scratch on the env's jerk action (--method scratch, PPO or SAC). SubprocVecEnv "
                     "workers (forkserver), seeded; SB3's Monitor, EvalCallback and CheckpointCallback; writes "
                     "the policy zip and its JSON sidecar, best_model.zip, checkpoints, curve.png and "
-                    "train.json to --out, all atomically. --hyperparams reads an rl-zoo3-style YAML; "
+                    "train.json to --out, all atomically. --hyperparams reads an RL Baselines3 Zoo YAML; "
                     "--steps, --envs, --seed given on the command line override it.",
         epilog="example (the shipped residual policy): waiter train --hyperparams "
                "planners/assets/residual_ppo.yml --seed 0 --out logs/train_residual")
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="residual (default) or scratch; with --hyperparams the YAML's env id decides")
     p.add_argument("--algo", choices=("ppo", "sac"), default=None, help="algorithm (default ppo; sac: scratch only)")
     p.add_argument("--hyperparams", type=Path, default=None, metavar="FILE",
-                   help="rl-zoo3-style YAML (e.g. planners/assets/residual_ppo.yml)")
+                   help="RL Baselines3 Zoo YAML (planners/assets/residual_ppo.yml, scratch_ppo.yml)")
     p.add_argument("--steps", type=int, default=None, help="environment steps in total (default 150000)")
     p.add_argument("--envs", type=int, default=None, help="SubprocVecEnv workers (default 2)")
     p.add_argument("--seed", type=int, default=None, help="seed of the policy and the envs (default 0)")

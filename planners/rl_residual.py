@@ -51,6 +51,7 @@ probability ``new_world_probability`` per episode.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -61,9 +62,8 @@ from scipy.linalg import expm
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
+from . import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
 from .policies import _chain_state, _deadbeat_gain
-
-RESIDUAL_ENV_ID = "WaiterResidual-v0"  # make it as "planners.rl_residual:WaiterResidual-v0"
 OBS_SIZE = 26
 G = 9.81
 MU_NOMINAL = 0.34
@@ -118,10 +118,20 @@ class ResidualConfig:
     stick_weight: float = 0.5
     success_bonus: float = 10.0
     failure_penalty: float = 30.0
-    max_steps: int = 600
+    max_steps: int = RESIDUAL_MAX_STEPS
     paper_probability: float = 0.3
     world_pool: int = 6
     new_world_probability: float = 0.25
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ResidualConfig":
+        """A ResidualConfig from a dict of its fields (an rl-zoo3 YAML's ``env_kwargs: {config: ...}``);
+        an unknown field is a ValueError that names it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"ResidualConfig has no field {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        return cls(**values)
 
     def __post_init__(self):
         for name in ("lambda_span", "lambda_omega", "theta_max_rad", "tilt_omega", "tilt_taper_s", "max_steps",
@@ -239,7 +249,7 @@ class ResidualController:
     def __init__(self, reference: ResidualReference, control_dt_s: float, config: ResidualConfig | None = None,
                  obs_slices: dict | None = None):
         self.ref = reference
-        self.cfg = config or ResidualConfig()
+        self.cfg = ResidualConfig.from_dict(config) if isinstance(config, dict) else (config or ResidualConfig())
         self.dt = float(control_dt_s)
         self.H = self.cfg.horizon_steps
         self._gain = _deadbeat_gain(self.dt, self.H)
@@ -355,7 +365,7 @@ class WaiterResidualEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, scenario: str | None = None, config: ResidualConfig | None = None,
+    def __init__(self, scenario: str | None = None, config: ResidualConfig | dict | None = None,
                  families: tuple[str, ...] = ("paper", "randomized"), render_mode: str | None = None):
         from waiter_env.env.randomization import RandomizeConfig
         from waiter_env.env.waiter import EnvConfig
@@ -363,7 +373,7 @@ class WaiterResidualEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r} (known: rgb_array)")
         self.render_mode = render_mode
-        self.cfg = config or ResidualConfig()
+        self.cfg = ResidualConfig.from_dict(config) if isinstance(config, dict) else (config or ResidualConfig())
         unknown = sorted(set(families) - {"paper", "randomized"})
         if unknown or not families:
             raise ValueError(f"unknown world family {unknown[0] if unknown else '(none)'!r} (known: paper, randomized)")
@@ -438,10 +448,6 @@ class WaiterResidualEnv(gym.Env):
             self.env.close()
             self.env = None
 
-
-if RESIDUAL_ENV_ID not in gym.registry:
-    gym.register(id=RESIDUAL_ENV_ID, entry_point="planners.rl_residual:WaiterResidualEnv",
-                 max_episode_steps=ResidualConfig().max_steps)
 
 
 # --- the trained policy in WaiterEnv -------------------------------------------------------

@@ -214,10 +214,10 @@ def test_cluster_options_are_checked():
 
 def test_a_grid_in_the_hyperparameter_yaml_gives_one_config_per_point(tmp_path):
     path = tmp_path / "grid.yml"
-    path.write_text("planners.rl_residual:WaiterResidual-v0:\n"
+    path.write_text("WaiterResidual-v0:\n"
                     "  n_timesteps: 2048\n  n_envs: 1\n"
                     "  learning_rate: {grid_search: [1.0e-4, 3.0e-4]}\n"
-                    "  env_kwargs:\n    time_cost_per_s: {grid_search: [2.0, 3.0]}\n")
+                    "  env_kwargs:\n    config:\n      time_cost_per_s: {grid_search: [2.0, 3.0]}\n")
     configs = grid_configs(path, eval_episodes=2)
     assert list(configs) == ["learning_rate=0.0001,time_cost_per_s=2", "learning_rate=0.0001,time_cost_per_s=3",
                              "learning_rate=0.0003,time_cost_per_s=2", "learning_rate=0.0003,time_cost_per_s=3"]

@@ -15,7 +15,8 @@ from test_cli_errors import error_line, waiter
 
 import waiter_env
 from planners.policies import PlannedTrajectoryPolicy
-from planners.rl import (ENV_IDS, SHIPPED_HYPERPARAMS, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY, RLPolicy,
+from planners.rl import (ENV_IDS, SHIPPED_HYPERPARAMS, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY,
+                         SHIPPED_SCRATCH_HYPERPARAMS, RLPolicy,
                          TrainConfig, TrainingError, build_model, config_from_hyperparams, evaluate, load_meta,
                          load_model, make_env, residual_policy, save_model, tensorboard_folder, train, vector_env)
 from planners.rl_residual import ResidualConfig, ResidualController, ResidualReference, WaiterResidualEnv
@@ -232,12 +233,30 @@ def test_hyperparams_yaml_gives_the_shipped_config_and_flags_override():
     assert config_from_hyperparams(SHIPPED_HYPERPARAMS, total_steps=1000, seed=None).total_steps == 1000
 
 
+def test_the_scratch_yaml_gives_the_shipped_scratch_policys_config():
+    cfg = config_from_hyperparams(SHIPPED_SCRATCH_HYPERPARAMS)
+    assert cfg.method == load_meta(SHIPPED_POLICY)["method"] == "scratch"
+    assert (cfg.total_steps, cfg.n_envs, cfg.failure_penalty, cfg.log_std_init) == (100_000, 2, 100.0, -2.0)
+
+
 @pytest.mark.parametrize("text, match", [("a: 1\nb: 2\n", "one env id"),
                                          ("nope-v0:\n  n_envs: 2\n", "unknown env id"),
-                                         ("waiter_env:waiter_env/Waiter-v0:\n  n_envs: 0\n", "n_envs must be >= 1"),
-                                         ("waiter_env:waiter_env/Waiter-v0:\n  frobnicate: 1\n", "unsupported keys"),
-                                         (ENV_IDS["residual"] + ":\n  env_kwargs: {theta_max_rad: -1}\n",
-                                          "theta_max_rad must be > 0")])
+                                         ("waiter_env:waiter_env/Waiter-v0:\n"
+                                          "  env_wrapper: planners.rl.scratch_wrapper\n  n_envs: 0\n",
+                                          "n_envs must be >= 1"),
+                                         ("waiter_env/Waiter-v0:\n  env_wrapper: planners.rl.scratch_wrapper\n"
+                                          "  frobnicate: 1\n", "unsupported keys"),
+                                         (ENV_IDS["residual"] + ":\n  env_kwargs: {config: {theta_max_rad: -1}}\n",
+                                          "theta_max_rad must be > 0"),
+                                         ("WaiterResidual-v0:\n  env_kwargs: {theta_max_rad: 0.2}\n",
+                                          r"unsupported env_kwargs \['theta_max_rad'\]"),
+                                         ("WaiterResidual-v0:\n  env_kwargs: {config: {theta: 0.2}}\n",
+                                          "ResidualConfig has no field 'theta'"),
+                                         ("WaiterResidual-v0:\n  normalize: true\n", "normalize: true"),
+                                         ("waiter_env/Waiter-v0:\n  n_envs: 1\n", "env_wrapper must be "
+                                          "planners.rl.scratch_wrapper"),
+                                         ("waiter_env/Waiter-v0:\n  env_wrapper: planners.rl.scratch_wrapper\n"
+                                          "  env_kwargs: {action_mode: torque}\n", "jerk action_mode")])
 def test_bad_hyperparams_are_one_line_errors(tmp_path, text, match):
     path = tmp_path / "hp.yml"
     path.write_text(text)

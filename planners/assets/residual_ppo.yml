@@ -1,11 +1,15 @@
-# rl-zoo3-style hyperparameters of planners/assets/residual_ppo_waiter.zip (read by
-# `waiter train --hyperparams FILE`; the top-level key is the env id, which picks the method).
-# Residual PPO on the TOPP-RA level-tray motion: action = (clock rate, tray tilt about E's x, y).
-planners.rl_residual:WaiterResidual-v0:
-  algo: ppo
+# Hyperparameters of planners/assets/residual_ppo_waiter.zip, in RL Baselines3 Zoo's layout: the key
+# is the env id, env_kwargs are WaiterResidualEnv's constructor arguments (config: ResidualConfig's
+# fields). Residual PPO on the TOPP-RA level-tray motion: action = (clock rate, tray tilt about E's
+# x, y). Either trainer reads it:
+#   waiter train --hyperparams planners/assets/residual_ppo.yml --seed 0 --out logs/train_residual
+#   python -m rl_zoo3.train --algo ppo --env WaiterResidual-v0 --gym-packages waiter_env planners \
+#       -conf planners/assets/residual_ppo.yml --seed 0
+WaiterResidual-v0:
   policy: 'MlpPolicy'
   n_envs: 2
   n_timesteps: !!float 2e5
+  normalize: false
   n_steps: 1024
   batch_size: 256
   n_epochs: 10
@@ -16,22 +20,23 @@ planners.rl_residual:WaiterResidual-v0:
   clip_range: 0.2
   policy_kwargs: "dict(log_std_init=-2.0, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
   env_kwargs:
-    lambda_base: 1.0
-    lambda_boost: 0.1
-    boost_s: [0.1, 0.2]
-    lambda_span: 0.35
-    lambda_omega: 4.0
-    theta_max_rad: 0.25
-    tilt_gain_rad: 0.5
-    tilt_lead_s: 0.0
-    tilt_omega: 10.0
-    tilt_taper_s: 0.3
-    time_cost_per_s: 8.0
-    slip_per_mm: 0.25
-    stick_soft: 1.0
-    stick_weight: 0.5
-    success_bonus: 10.0
-    failure_penalty: 30.0
-    paper_probability: 0.3
-    world_pool: 6
-    new_world_probability: 0.25
+    config:
+      lambda_base: 1.0
+      lambda_boost: 0.1
+      boost_s: [0.1, 0.2]
+      lambda_span: 0.35
+      lambda_omega: 4.0
+      theta_max_rad: 0.25
+      tilt_gain_rad: 0.5
+      tilt_lead_s: 0.0
+      tilt_omega: 10.0
+      tilt_taper_s: 0.3
+      time_cost_per_s: 8.0
+      slip_per_mm: 0.25
+      stick_soft: 1.0
+      stick_weight: 0.5
+      success_bonus: 10.0
+      failure_penalty: 30.0
+      paper_probability: 0.3
+      world_pool: 6
+      new_world_probability: 0.25
