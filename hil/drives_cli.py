@@ -63,8 +63,27 @@ def register_drives(hsub: argparse._SubParsersAction) -> None:
                    help="add N to the process's nice value before serving (negative: a higher CPU priority, "
                         "which needs the privilege, e.g. root or CAP_SYS_NICE): the 400 us loop comes first on a "
                         "busy machine")
+    p.add_argument("--realtime", type=int, default=None, metavar="PRIO",
+                   help="run the loop as a real-time thread (Linux SCHED_FIFO at PRIO 1-99; root or CAP_SYS_NICE): "
+                        "on a loaded machine it keeps its 400 us steps, which --nice alone does not guarantee; it "
+                        "still sleeps between steps, and when behind it runs until it has caught up")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="skip hil_drive_states.png")
     p.set_defaults(func=cmd_drives)
+
+
+def _realtime(priority: int) -> None:
+    import os
+
+    from .drives_server import DrivesServerError
+
+    if not 1 <= priority <= 99:
+        raise DrivesServerError(f"--realtime must be 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        why = getattr(exc, "strerror", None) or "not available on this system"
+        raise DrivesServerError(f"--realtime {priority}: not permitted here ({why}); run without it or with the "
+                                "privilege (root, CAP_SYS_NICE)") from None
 
 
 def _cycle_s(cycle_ms: float, dt_s: float) -> float:
@@ -108,6 +127,8 @@ def cmd_drives(args) -> int:
         except OSError as exc:
             raise DrivesServerError(f"--nice {args.nice}: not permitted here ({exc.strerror}); run without it or "
                                     "with the privilege (root, CAP_SYS_NICE)") from None
+    if args.realtime is not None:
+        _realtime(args.realtime)
     if not 1 <= args.loss_cycles <= 255:
         raise DrivesServerError(f"--loss-cycles must be 1..255, got {args.loss_cycles}")
     if args.seconds is not None and args.seconds <= 0:

@@ -66,6 +66,9 @@ STEPS_PER_CUP_SAMPLE = 25  # the cups are sampled every 10 ms of plant time, as 
 CHUNK_STEPS = 2_500        # the trace grows in chunks of 1 s of plant time (one chunk's fold: < 0.5 ms)
 TRACE_KEEP_S = 600.0       # hil_trace.npz keeps the last 10 minutes of a longer session
 HIST_MAX_US = 1_000_000    # timing histograms: 1 us bins up to 1 s
+LOG_BATCH = 8             # frames written to the CAN log at a time (about 40 us)
+LOG_IDLE_S = 1e-4          # ... while at least this much of the step is left
+LOG_BACKLOG = 512          # beyond this many frames not yet written, a batch every step whatever is left
 STAMP_TRUST_S = 10.0       # a frame's timestamp further from now than this is another clock's: not used
 
 
@@ -521,6 +524,7 @@ class DriveServer:
         self.error: str | None = None
         self.stopped_by: str | None = None
         self.wall_s = 0.0
+        self.t0_epoch_s: float | None = None
         self._stop: str | None = None
 
     def plant_time_s(self) -> float:
@@ -598,14 +602,19 @@ class DriveServer:
         self._stop = "bus lost"
 
     def _wait_until(self, deadline: float) -> None:
-        """Serve frames until ``deadline`` (perf_counter s); write the log while nothing is due."""
+        """Serve frames until ``deadline`` (perf_counter s); write the log while nothing is due,
+        and a batch every step once it lags: the frames not yet written stay few, whatever the
+        traffic (a backlog that grew with every 2 ms cycle made each collection longer: 17 ms
+        after 12 s, 37 ms after 25 s)."""
         record, log = self.link.record, self._log
+        if log is not None and len(record) > LOG_BACKLOG:
+            log.write(record, LOG_BATCH)
         while self._stop is None:
             remaining = deadline - time.perf_counter()
             if remaining <= 0.0:
                 return
-            if log is not None and record and remaining > 2.5e-4:
-                log.write(record, min(len(record), 16))
+            if log is not None and record and remaining > LOG_IDLE_S:
+                log.write(record, min(len(record), LOG_BATCH))
                 continue
             if self._receive(remaining):
                 self._cork.hold()  # the drives' answers leave together
@@ -637,6 +646,8 @@ class DriveServer:
         gc.freeze()
         t0 = time.perf_counter()
         self._epoch_offset_s = time.time() - t0
+        # the wall clock at plant time 0 (steps are due at it + their plant time)
+        self.t0_epoch_s = t0 + self._epoch_offset_s - plant.steps * dt
         self.boot()
         k, prev_start = 0, t0
         try:
@@ -712,7 +723,8 @@ class DriveServer:
                "missed_deadlines": int(self.missed_deadlines), "lateness": late.stats(),
                "cycle_to_cycle_jitter": self.jitter.stats(), "late_steps": late.count_above(self.dt_s),
                "max_behind_steps": int(np.floor(self.max_lateness_s / self.dt_s)),
-               "longest_stall_ms": self.max_lateness_s * 1e3, "stalls": self.stalls.as_dict()}
+               "longest_stall_ms": self.max_lateness_s * 1e3, "stalls": self.stalls.as_dict(),
+               "t0_epoch_s": self.t0_epoch_s}
         intervals = max(self.sync_count - 1, 0)
         out["sync"] = {"count": self.sync_count, "expected_interval_steps": self.expected_sync_steps(),
                        "late_cycles": int(self.sync_late), "early_cycles": int(self.sync_early),
