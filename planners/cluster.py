@@ -570,8 +570,11 @@ def summary_markdown(summary: dict) -> str:
     for p in summary["points"]:
         lines.append(f"| {p['point'] or '-'} | {len(p['seeds'])} | {fmt(p['success_rate'], '{:.0%}')} | "
                      f"{fmt(p['t_e_mean_s'], '{:.3f}')} |")
+    episodes = sorted({p["config"].get("eval_episodes") for p in summary["points"]} - {None})
+    each = f", {' or '.join(map(str, episodes))} episodes each" if episodes else ""
     lines += ["", "Mean ± sample standard deviation over the seeds of each run's final evaluation "
-                  "(`planners.rl.train`: deterministic, eval_episodes episodes); t_e over successful episodes."]
+                  f"(`planners.rl.train`: deterministic{each}); t_e over successful episodes, - where none "
+                  "succeeded."]
     return "\n".join(lines)
 
 

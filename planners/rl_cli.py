@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from waiter_env.scenario import PAPER_SCENARIO
@@ -115,10 +116,12 @@ def cmd_train(args) -> int:
     tail = result.episode_returns[-20:]
     mean = f"{tail.mean():.2f}" if len(tail) else "n/a"
     print(f"trained {config.method} {config.algo.upper()} for {result.model.num_timesteps} steps in "
-          f"{result.wall_s:.0f} s ({result.steps_per_s:.0f} steps/s, {config.n_envs} workers); "
+          f"{result.wall_s:.0f} s ({result.steps_per_s:.0f} steps/s, {config.n_envs} "
+          f"worker{'s' if config.n_envs != 1 else ''}); "
           f"{len(result.episode_returns)} episodes, mean return of the last 20: {mean}")
-    print(f"final evaluation ({config.eval_episodes} episodes): success {result.success_rate:.0%}, "
-          f"mean t_e {result.t_e_mean_s:.3f} s")
+    t_e = f"mean t_e {result.t_e_mean_s:.3f} s" if math.isfinite(result.t_e_mean_s) else "no episode succeeded"
+    print(f"final evaluation ({config.eval_episodes} episode{'s' if config.eval_episodes != 1 else ''}): "
+          f"success {result.success_rate:.0%}, {t_e}")
     print(f"policy: {result.files['policy']}  curve: {result.files['curve']}")
     return 0
 

@@ -23,6 +23,7 @@ from planners.cluster import (  # noqa: E402
     parse_seeds,
     ray_session,
     summarize,
+    summary_markdown,
 )
 
 METHODS4 = ("planner", "toppra", "rl", "naive")  # 4 episodes: every method on one randomized draw
@@ -236,6 +237,10 @@ def test_the_summary_is_mean_and_std_over_seeds():
     point = summary["points"][0]
     assert point["success_rate"]["mean"] == pytest.approx(0.5) and point["success_rate"]["std"] == pytest.approx(0.5)
     assert point["t_e_mean_s"] == {"mean": 2.5, "std": pytest.approx(0.7071, abs=1e-4), "n": 2}
+    from planners.rl import TrainConfig
+
+    text = summary_markdown(summarize(runs[2:], {"": TrainConfig(eval_episodes=4)}, (2,), 1.0, "ray"))
+    assert "4 episodes each" in text and "| - | 1 | 0% ± 0% | - |" in text and "nan" not in text
 
 
 TINY_TRAIN = ("--steps", "256", "--envs", "1", "--eval-every", "0", "--eval-episodes", "1", "--checkpoint-every", "0")
