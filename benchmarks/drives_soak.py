@@ -3,9 +3,12 @@ process (``tests/cia402_master.py``: BaseNode402, the EDS, no project code) over
 python-can-remote bridge, the drives' default watchdog (3 cycles).
 
 Prints, and as one JSON object on its last line:
-- false_faults: drive faults that the master's own record does not explain (a SYNC it sent more
-  than the watchdog's window late, within 50 ms of the fault). Target 0.
-- master_late_faults: faults the master caused (it re-enables the drives and goes on);
+- false_faults: drive faults that neither the master's own record (a SYNC it sent more than the
+  watchdog's window late, within 50 ms of the fault) nor the bus's explains (SYNCs that arrived
+  more than the window apart, by the arrival times the station judges by: a bridge that forwarded
+  late). The station's own faults. Target 0.
+- master_late_faults, bus_late_faults: the faults the master caused (it re-enables the drives and
+  goes on) and those the bus (the bridge) caused;
 - rss_growth_mb: the drives process's resident memory at the end minus 90 s in (after the trace
   ring of 60 s has filled). Target < 5 MB.
 - lateness_p99_ms, lateness_max_ms: how late the station's 400 us steps started (hil.json);
@@ -119,12 +122,16 @@ def soak(minutes: float, out: Path) -> dict:
     faults = {}
     for f in summary["drive_faults"]:  # one event per drive: a fault episode is its time
         faults.setdefault(round(f["t_s"], 3), []).append(f["code"])
-    false = [t for t in faults if not explained(t0 + t, gaps)]
+    bus_gaps = [(g["t_epoch_s"], g["gap_ms"]) for g in summary["jitter"]["sync"].get("gaps_beyond_window", [])]
+    by_master = [t for t in faults if explained(t0 + t, gaps)]
+    by_bus = [t for t in faults if t not in by_master and explained(t0 + t, bus_gaps)]
+    false = [t for t in faults if t not in by_master and t not in by_bus]
     lateness = summary["jitter"]["lateness"]
     return {
         "minutes": minutes, "cycle_ms": 2.0, "realtime": CAN_RT,
         "false_faults": len(false), "false_fault_times_s": false[:10],
-        "master_late_faults": len(faults) - len(false), "master_recoveries": len(report.get("recoveries", [])),
+        "master_late_faults": len(by_master), "bus_late_faults": len(by_bus),
+        "master_recoveries": len(report.get("recoveries", [])),
         "master_sync_gaps_beyond_window": len(gaps), "master_sync_gap_max_ms": report.get("sync_gap_max_ms"),
         "rss_early_mb": rss_early, "rss_end_mb": rss_end,
         "rss_growth_mb": None if rss_early is None else rss_end - rss_early,
@@ -150,7 +157,8 @@ def main() -> int:
         result = soak(args.minutes, args.out or Path(tmp))
     print(f"false faults {result['false_faults']} (target 0); faults the master caused "
           f"{result['master_late_faults']} ({result['master_sync_gaps_beyond_window']} SYNC intervals of its own "
-          f"beyond 6 ms, max {result['master_sync_gap_max_ms']:.1f} ms)", file=sys.stderr)
+          f"beyond 6 ms, max {result['master_sync_gap_max_ms']:.1f} ms), the bridge {result['bus_late_faults']}",
+          file=sys.stderr)
     growth = result["rss_growth_mb"]
     print(f"RSS growth {growth:.2f} MB (target < {RSS_TARGET_MB:g}); station lateness p99 "
           f"{result['lateness_p99_ms']:.3f} ms, max {result['lateness_max_ms']:.1f} ms", file=sys.stderr)

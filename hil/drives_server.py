@@ -515,6 +515,7 @@ class DriveServer:
         self.stalls = StationStalls(on_stall=on_stall)
         self.sync_count, self.sync_late, self.sync_early = 0, 0, 0
         self.sync_interval_jitter = _Series(1000)
+        self.sync_gaps: list[tuple[float, float]] = []  # (wall clock s, s) of SYNC intervals beyond the window
         self._last_sync_step, self._last_sync_wall_s = 0, 0.0
         self._expected_steps = self.expected_sync_steps()
         self.received = 0
@@ -557,7 +558,10 @@ class DriveServer:
             interval = steps - self._last_sync_step
             self.sync_late += interval > expected
             self.sync_early += interval < expected
-            self.sync_interval_jitter.append(arrival - self._last_sync_wall_s - expected * self.dt_s)
+            gap = arrival - self._last_sync_wall_s
+            self.sync_interval_jitter.append(gap - expected * self.dt_s)
+            if gap > self.stalls.window_s and len(self.sync_gaps) < 100:  # the bus's own, by arrival time
+                self.sync_gaps.append((self._last_sync_wall_s + self._epoch_offset_s, gap))
         self.sync_count += 1
         self._last_sync_step, self._last_sync_wall_s = steps, arrival
         self.trace.cycle(steps * self.dt_s, [d.sm.statusword for d in self.station.drives], plant._q)
@@ -729,7 +733,8 @@ class DriveServer:
         out["sync"] = {"count": self.sync_count, "expected_interval_steps": self.expected_sync_steps(),
                        "late_cycles": int(self.sync_late), "early_cycles": int(self.sync_early),
                        "late_share": float(self.sync_late / intervals) if intervals else None,
-                       "interval_jitter": self.sync_interval_jitter.stats()}
+                       "interval_jitter": self.sync_interval_jitter.stats(),
+                       "gaps_beyond_window": [{"t_epoch_s": t, "gap_ms": g * 1e3} for t, g in self.sync_gaps]}
         return out
 
     def summary(self, extra: dict | None = None) -> dict:

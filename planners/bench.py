@@ -745,7 +745,9 @@ def _replan_columns(replans: list) -> dict:
             "replan_p99_s_max": max(r["solve_p99_s"] for r in replans) if replans else nan,
             "replan_max_s": max(r["solve_max_s"] for r in replans) if replans else nan,
             "replans": sum(r["replans"] for r in replans), "replans_late": sum(r["late"] for r in replans),
-            "replans_failed": sum(r["failed"] for r in replans)}
+            "replans_failed": sum(r["failed"] for r in replans),
+            "replans_unfinished": sum(r.get("unfinished", 0) for r in replans),
+            "episodes_p99_at_period": sum(r["solve_p99_s"] >= r["period_s"] for r in replans)}
 
 
 COLUMNS = (("method", "method", "{}"), ("episodes", "episodes", "{}"), ("success_rate", "success", "{:.0%}"),
@@ -797,7 +799,9 @@ def markdown(rows, family_rows, config: BenchConfig, meta: dict) -> str:
     parts += [f"\n`{r['method']}` re-planned every {1e3 * r['replan_period_s']:.0f} ms: {r['replans']} re-plans, "
               f"solve time median p50 {1e3 * r['replan_p50_s_median']:.0f} ms, worst episode's p99 "
               f"{1e3 * r['replan_p99_s_max']:.0f} ms, max {1e3 * r['replan_max_s']:.0f} ms; {r['replans_late']} late, "
-              f"{r['replans_failed']} failed." for r in rows if r["replans"]]
+              f"{r['replans_failed']} failed, {r['replans_unfinished']} cut short by the iteration budget (not "
+              f"played); p99 at or above the period in {r['episodes_p99_at_period']} episodes."
+              for r in rows if r["replans"]]
     parts += ["", "t_e: time to rest at s = 1 (successful episodes only). "
                   + ("" if meta["naive_duration_s"] is None else
                      f"Naive motion: {meta['naive_duration_s']:.2f} s smooth cruise. ")

@@ -107,6 +107,7 @@ class FrictionBelief:
         held: the largest demand that no cup slipped at within ``credit_delay_s`` after it (a
             slip shows some tens of ms late): mu is at least this.
         slipped_cup: the first cup that slipped, or None.
+        backed_off: the demand of the latest plan since the slip (None before one).
     """
 
     low: float
