@@ -12,9 +12,12 @@ watchdog (0x2020/0x2021). Their axis loop holds the arm from power-up (the holdi
 master needs only CiA 301/402 standard objects: NMT, SDO, the PDO communication and mapping
 objects, 0x6040/0x6041, 0x6060/0x6061, 0x607A, 0x6064, 0x1006/0x60C2, heartbeat and EMCY.
 
-The real-time loop (``DriveServer.run``) is one thread: plant step k is due at t0 + k * 400 us.
-While it waits for that instant it receives frames (``bus.recv`` with the time left as timeout)
-and hands each at once to the drives, which answer (SDO, TPDOs on SYNC) within that call. Then
+The real-time loop (``DriveServer.run``) is one thread: plant step k belongs to t0 + k * 400 us
+on the bus's clock and runs ``DELIVERY_SLACK_S`` (2 ms) later. While it waits it receives frames
+(``bus.recv`` with the time left as timeout) and hands those that arrived (their timestamps) by
+the step's time at once to the drives, which answer (SDO, TPDOs on SYNC) within that call: a
+frame is applied at the step its arrival belongs to, also when the station was behind or the
+bridge handed it over up to 2 ms late, so no SYNC that came is ever taken for a missing one. Then
 every drive's 400 us loop computes its torque and the plant steps once. A step that starts late
 is still run: behind the clock, the loop runs the steps back to back, in lock with the drives,
 until it has caught up; no plant step is ever skipped. Every step's start lateness is recorded;
@@ -69,6 +72,7 @@ HIST_MAX_US = 1_000_000    # timing histograms: 1 us bins up to 1 s
 LOG_BATCH = 8             # frames written to the CAN log at a time (about 40 us)
 LOG_IDLE_S = 1e-4          # ... while at least this much of the step is left
 LOG_BACKLOG = 512          # beyond this many frames not yet written, a batch every step whatever is left
+DELIVERY_SLACK_S = 2e-3    # a step runs this long after its time: a frame handed over that late still meets it
 STAMP_TRUST_S = 10.0       # a frame's timestamp further from now than this is another clock's: not used
 
 
@@ -605,11 +609,11 @@ class DriveServer:
             self.error = f"CAN bus lost: {type(exc).__name__}: {exc}"
         self._stop = "bus lost"
 
-    def _wait_until(self, deadline: float) -> None:
+    def _wait_until(self, deadline: float, horizon: float) -> None:
         """Serve frames until ``deadline`` (perf_counter s); write the log while nothing is due,
         and a batch every step once it lags: the frames not yet written stay few, whatever the
         traffic (a backlog that grew with every 2 ms cycle made each collection longer: 17 ms
-        after 12 s, 37 ms after 25 s)."""
+        after 12 s, 37 ms after 25 s). Frames that arrived up to ``horizon`` reach the drives."""
         record, log = self.link.record, self._log
         if log is not None and len(record) > LOG_BACKLOG:
             log.write(record, LOG_BATCH)
@@ -622,7 +626,7 @@ class DriveServer:
                 continue
             if self._receive(remaining):
                 self._cork.hold()  # the drives' answers leave together
-                self._release(time.perf_counter())
+                self._release(min(time.perf_counter(), horizon))
                 self._cork.flush()
 
     # --- the loop ----------------------------------------------------------------------------
@@ -656,15 +660,15 @@ class DriveServer:
         k, prev_start = 0, t0
         try:
             while self._stop is None and (n_steps is None or k < n_steps):
-                deadline = t0 + k * dt
+                deadline = t0 + k * dt  # the step's time on the bus's clock; it runs DELIVERY_SLACK_S later
                 self._flush_sends()
-                self._wait_until(deadline)
+                self._wait_until(deadline + DELIVERY_SLACK_S, deadline)
                 self._cork.hold()
                 while self._receive(0.0):  # whatever came in meanwhile (also when behind) ...
                     pass
                 self._release(deadline)  # ... reaches the drives if it came before this step's time
                 start = time.perf_counter()
-                late = start - deadline
+                late = start - deadline - DELIVERY_SLACK_S
                 lateness.append(late)
                 if late > self.max_lateness_s:
                     self.max_lateness_s = late
@@ -687,7 +691,7 @@ class DriveServer:
                         self._expected_steps = self.expected_sync_steps()
                         self.stalls.window_s = self.sync_loss_window_s()
                 k += 1
-                if time.perf_counter() > t0 + k * dt:
+                if time.perf_counter() > t0 + k * dt + DELIVERY_SLACK_S:
                     self.missed_deadlines += 1
         finally:
             self._flush_sends()
