@@ -128,12 +128,14 @@ def csp_run(session, *args: str, attempts: int = 3) -> dict:
     and is run again; a fault without such a gap is a false fault and fails at once."""
     for _ in range(attempts):
         report = session.master("csp", *args)
+        if "emcy_while_running" not in report:  # canopen gave up enabling (its 0.4 s timeouts): no run
+            continue
         faulted = any(report["emcy_while_running"].values()) or not report["ok"]
         if not faulted:
             break
         assert report["sync_gap_max_ms"] > SYNC_WINDOW_MS, ("a fault the master did not cause",
                                                             {k: v for k, v in report.items() if k != "stderr"})
-    assert report["ok"] and report["returncode"] == 0, {k: v for k, v in report.items() if k != "stderr"}
+    assert report["ok"] and report["returncode"] == 0, report
     assert all(s == "OPERATION ENABLED" for s in report["states_enabled"])
     assert not any(report["emcy_while_running"].values())
     assert max(report["max_error_rad"].values()) <= 5e-3
