@@ -56,7 +56,7 @@ class MpcConfig:
             sticking cup creeps some 0.03 mm/s in the plant, 2.4 um in two periods; a slipping
             one accelerates).
         max_iter: IPOPT iterations per re-plan, a fixed budget that keeps a re-plan within its
-            period (some 6 ms each at n = 30 here, plus 6 ms) and the result independent of the
+            period (some 8 ms each at n = 30 here, plus 12 ms) and the result independent of the
             host's speed. A re-plan cut short by it is taken when its rows break their bounds by
             at most ``accept_violation`` (real-time iterations); otherwise the motion in force
             goes on and the next re-plan carries on from the unfinished one's iterate.
@@ -72,11 +72,11 @@ class MpcConfig:
             to the margin below it (``FrictionBelief.demand``).
     """
 
-    period_s: float = 0.04
+    period_s: float = 0.05
     n_intervals: int = 30
     probe_step: float = 0.0075
     slip_threshold_m: float = 1.5e-5
-    max_iter: int = 4
+    max_iter: int = 3
     accept_violation: float = 1e-3
     tol: float = 1e-4
     min_remaining_s: float = 0.15

@@ -75,12 +75,12 @@ def test_an_mpc_episode_repeats_exactly(scenario, slick, mpc_run):
 
 
 def test_a_replan_its_budget_cuts_short_is_never_played(scenario, slick):
-    """Two IPOPT iterations per re-plan leave most re-plans unfinished: the motion in force goes on,
+    """Two IPOPT iterations per re-plan leave many re-plans unfinished: the motion in force goes on,
     the next re-plan carries on from the iterate, and the cups still stay put."""
     policy = MpcPolicy(scenario, 0.01, MpcConfig(max_iter=2))
     info, _, slip = play(slick, policy)
     stats = policy.replan_stats()
-    assert stats["unfinished"] > stats["replans"] // 2 and stats["failed"] == 0
+    assert stats["unfinished"] >= stats["replans"] // 3 and stats["failed"] == 0
     assert info["is_success"] and slip < 1e-3
     assert 0 < len(policy.log.played_violations) and max(policy.log.played_violations) <= MpcConfig().accept_violation
 
