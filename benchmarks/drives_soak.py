@@ -25,14 +25,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from hil.bridge import CAN_REALTIME, BridgeError, RemoteBridge, priority
 
 ROOT = Path(__file__).resolve().parents[1]
 MASTER = ROOT / "tests" / "cia402_master.py"
@@ -41,33 +41,6 @@ RSS_TARGET_MB = 5.0
 RSS_FROM_S = 90.0
 SYNC_WINDOW_S = 0.006  # 3 cycles of 2 ms
 MATCH_S = 0.05
-CAN_RT = hasattr(os, "sched_setscheduler") and os.geteuid() == 0
-
-
-def priority(rt: int):
-    def apply() -> None:
-        if CAN_RT:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))
-        else:
-            os.nice(5)
-    return apply
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise SystemExit(f"drives_soak: error: the bridge does not listen on port {port}")
 
 
 def rss_mb(pid: int) -> float:
@@ -84,16 +57,16 @@ def explained(fault_epoch_s: float, gaps) -> bool:
 
 def soak(minutes: float, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    url = f"ws://127.0.0.1:{port}/"
-    bridge = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"soak-{port}", "-H",
-                               "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              preexec_fn=priority(18))
+    try:
+        bridge = RemoteBridge(preexec_fn=priority(18))
+    except BridgeError as exc:
+        raise SystemExit(f"drives_soak: error: {exc}") from None
+    url = bridge.url
     drives = None
     try:
-        wait_for_port(port)
-        drives = subprocess.Popen(WAITER + ["hil", "drives", *(["--realtime", "20"] if CAN_RT else []), "--interface",
-                                            "remote", "--channel", url, "--out", str(out / "drives"), "--no-plots"],
+        realtime = ["--realtime", "20"] if CAN_REALTIME else []
+        drives = subprocess.Popen(WAITER + ["hil", "drives", *realtime, "--interface", "remote", "--channel", url,
+                                            "--out", str(out / "drives"), "--no-plots"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         move_s = minutes * 60.0
         master = subprocess.Popen([sys.executable, str(MASTER), url, "csp", str(out / "master.json"), "--move-s",
@@ -111,10 +84,10 @@ def soak(minutes: float, out: Path) -> dict:
         drives.send_signal(signal.SIGINT)
         _, drives_err = drives.communicate(timeout=120)
     finally:
-        for proc in (drives, bridge):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                proc.wait(30)
+        if drives is not None and drives.poll() is None:
+            drives.terminate()
+            drives.wait(30)
+        bridge.close()
     report = json.loads((out / "master.json").read_text())
     summary = json.loads((out / "drives" / "hil.json").read_text())
     t0 = summary["jitter"]["t0_epoch_s"]
@@ -128,7 +101,7 @@ def soak(minutes: float, out: Path) -> dict:
     false = [t for t in faults if t not in by_master and t not in by_bus]
     lateness = summary["jitter"]["lateness"]
     return {
-        "minutes": minutes, "cycle_ms": 2.0, "realtime": CAN_RT,
+        "minutes": minutes, "cycle_ms": 2.0, "realtime": CAN_REALTIME,
         "false_faults": len(false), "false_fault_times_s": false[:10],
         "master_late_faults": len(by_master), "bus_late_faults": len(by_bus),
         "master_recoveries": len(report.get("recoveries", [])),

@@ -29,6 +29,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 from tqdm import tqdm  # noqa: E402
 
 from hil.busload import BusLoadWarning  # noqa: E402
+from hil.bridge import RemoteBridge  # noqa: E402
 from hil.busload import DEFAULT_CYCLE_S  # noqa: E402
 from hil.runner import HilConfig, HilRig, cycle_jitter_stats, jitter_stats  # noqa: E402
 from waiter_env.plant.backend import SimBackend  # noqa: E402
@@ -100,26 +101,19 @@ def drives_paced(seconds: float = 10.0, cycle_ms: float = 2.0) -> dict:
     about ``seconds`` s of SYNC at ``cycle_ms``. Returns the drives' own timing from hil.json:
     missed 400 us deadlines, cycle-to-cycle jitter of the loop (p50, p99), the share of bus
     cycles whose SYNC came later than the interpolation period, and the master's follow error."""
-    import socket
     import subprocess
     import tempfile
 
     root = Path(__file__).resolve().parents[1]
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    url = f"ws://127.0.0.1:{port}/"
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         # the priorities of tests/test_hil_drives_process.py: drives first, then master and bridge
         root_user = hasattr(os, "geteuid") and os.geteuid() == 0
         others = (lambda: os.nice(-5)) if root_user else (lambda: os.nice(5))
         priority = ["--nice", "-10"] if root_user else []
-        bridge = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"bench-{port}",
-                                   "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL, preexec_fn=others)
+        bridge = RemoteBridge(preexec_fn=others)
+        url = bridge.url
         try:
-            time.sleep(1.0)
             drives = subprocess.Popen([sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())",
                                        "hil", "drives", *priority, "--interface", "remote", "--channel", url,
                                        "--seconds",
@@ -132,8 +126,7 @@ def drives_paced(seconds: float = 10.0, cycle_ms: float = 2.0) -> dict:
             load_end = os.getloadavg()
             drives.wait(seconds + 60)
         finally:
-            bridge.terminate()
-            bridge.wait(10)
+            bridge.close()
         summary = json.loads(Path(f"{tmp}/drives/hil.json").read_text())
         report = json.loads(Path(f"{tmp}/master.json").read_text())
     timing = summary["jitter"]

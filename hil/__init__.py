@@ -23,6 +23,8 @@ Modules, one job each:
 - ``drives_server``: the six drives and the plant served to a master of the user's own on any
   python-can bus (``waiter hil drives``), paced to 400 us, in bounded memory.
 - ``drives_cli``: the options and command of ``waiter hil drives``.
+- ``bridge``: a python-can-remote bridge in its own process on a free port (``RemoteBridge``), and
+  the real-time priorities of a bench's processes.
 - ``plots``: a replay's figures: tracking error through CAN (against a direct run) and the
   drives' CiA 402 states over time.
 - ``faults``: dropped, delayed, duplicated, corrupted frames; drive faults; master bus-off.

@@ -17,55 +17,22 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from hil.bridge import CAN_REALTIME, RemoteBridge, priority
 
 ROOT = Path(__file__).resolve().parents[1]
 MASTER = ROOT / "tests" / "cia402_master.py"
 WAITER = [sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())"]
 NODES = (1, 2, 3, 4, 5, 6)
-CAN_RT = hasattr(os, "sched_setscheduler") and hasattr(os, "geteuid") and os.geteuid() == 0
-DRIVES_RT = ["--realtime", "20"] if CAN_RT else []
-
-
-def priority(rt: int):
-    """A preexec_fn: real-time at ``rt`` (below the drives' 20) where permitted, else a lower
-    weight than the drives'."""
-    def apply() -> None:
-        if CAN_RT:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))
-        else:
-            os.nice(5)
-    return apply
-
-
+DRIVES_RT = ["--realtime", "20"] if CAN_REALTIME else []
 BRIDGE_RT, MASTER_RT = 18, 15  # the bridge is the bus: it stamps each frame as it reads it
 SYNC_WINDOW_MS = 6.0  # the drives' default watchdog: 3 cycles of 2 ms
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, proc, timeout_s: float = 10.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        assert proc.poll() is None, "the bridge exited"
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on port {port}")
 
 
 class Session:
@@ -73,13 +40,8 @@ class Session:
 
     def __init__(self, tmp: Path):
         self.tmp = tmp
-        port = free_port()
-        self.url = f"ws://127.0.0.1:{port}/"
-        self.bridge = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c",
-                                        f"waiter-ext-{port}", "-H", "127.0.0.1", "-p", str(port)],
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                       preexec_fn=priority(BRIDGE_RT))
-        wait_for_port(port, self.bridge)
+        self.bridge = RemoteBridge(preexec_fn=priority(BRIDGE_RT))
+        self.url = self.bridge.url
         self.out = tmp / "drives"
         self.drives = subprocess.Popen(WAITER + ["hil", "drives", *DRIVES_RT, "--interface", "remote", "--channel",
                                                  self.url, "--out", str(self.out), "--no-plots"],
@@ -108,8 +70,7 @@ class Session:
             if self.drives.poll() is None:
                 self.drives.kill()
                 self.drives.communicate()
-            self.bridge.terminate()
-            self.bridge.wait(10)
+            self.bridge.close()
         return self.drives.returncode, stderr, json.loads((self.out / "hil.json").read_text())
 
 
@@ -118,7 +79,7 @@ def session(tmp_path_factory):
     pytest.importorskip("can_remote")
     s = Session(tmp_path_factory.mktemp("external"))
     yield s
-    if s.drives.poll() is None or s.bridge.poll() is None:
+    if s.drives.poll() is None or s.bridge.proc.poll() is None:
         s.stop()
 
 

@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.bridge import RemoteBridge, free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 EDS = ROOT / "hil" / "drive402.eds"
 WAITER = [sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())"]
@@ -183,40 +185,13 @@ def master_main(argv) -> int:
 
 
 # --- helpers ----------------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, proc, timeout_s: float = 10.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        assert proc.poll() is None, "the bridge exited"
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on port {port}")
-
-
 @pytest.fixture
 def bridge(tmp_path):
     """python-can-remote's bridge on a free loopback port: its ws:// URL."""
     pytest.importorskip("can_remote")
-    port = free_port()
-    log = open(tmp_path / "bridge.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"waiter-test-{port}",
-                             "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=subprocess.STDOUT,
-                            preexec_fn=lambda: os.nice(NICE_OTHERS))
-    try:
-        wait_for_port(port, proc)
-        yield f"ws://127.0.0.1:{port}/"
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        log.close()
+    with open(tmp_path / "bridge.log", "w") as log, \
+            RemoteBridge(preexec_fn=lambda: os.nice(NICE_OTHERS), log=log) as remote:
+        yield remote.url
 
 
 # the drives' communication watchdog (0x2020) for the test: 8 cycles, 160 ms without SYNC at the
@@ -430,12 +405,9 @@ def test_readme_example_runs_as_printed(tmp_path):
     code = readme_example()
     port = README_PORT if _port_free(README_PORT) else free_port()
     code = code.replace(f"ws://127.0.0.1:{README_PORT}/", f"ws://127.0.0.1:{port}/")
-    bridge = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "waiter", "-H", "127.0.0.1",
-                               "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              preexec_fn=lambda: os.nice(NICE_OTHERS))
+    bridge = RemoteBridge("waiter", port, preexec_fn=lambda: os.nice(NICE_OTHERS))
     try:
-        wait_for_port(port, bridge)
-        url = f"ws://127.0.0.1:{port}/"
+        url = bridge.url
         proc = drives(["--interface", "remote", "--channel", url, "--seconds", "14", "--out", str(tmp_path / "d"),
                        "--no-plots"])
         try:
@@ -458,8 +430,7 @@ def test_readme_example_runs_as_printed(tmp_path):
         finally:
             stdout, stderr = _finish(proc)
     finally:
-        bridge.terminate()
-        bridge.wait(10)
+        bridge.close()
     assert r.returncode == 0, r.stderr[-2000:]
     words = r.stdout.split()
     assert words[0] == "moved" and words[2:] == ["rad;", "state", "OPERATION", "ENABLED"], r.stdout
