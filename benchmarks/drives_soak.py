@@ -32,7 +32,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.bridge import CAN_REALTIME, BridgeError, RemoteBridge, priority
+# benchmarks/hil.py beside this script would shadow the hil package
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from hil.bridge import CAN_REALTIME, BridgeError, RemoteBridge, priority  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MASTER = ROOT / "tests" / "cia402_master.py"
