@@ -8,21 +8,21 @@ Modules, one job each:
   with wire time, error counters and bus-off, that dispatches frames
   synchronously between the master and the drive station, with fault injection and recording.
 - ``cia402``: the drive side of the CiA 402 state machine.
-- ``node``: the drive's CiA 301 node (``canopen.LocalNode`` from ``drive402.eds``): SDO checked
-  against the EDS with the standard's aborts, NMT resets.
-- ``drive``: the drive emulator on that node, its 400 us loop, the cyclic modes, faults and EMCY;
-  ``DriveStation`` hosts six of them and checks every frame.
-- ``profiles``: profile position, profile velocity and homing (trapezoid ramps, set-point
-  handshake, home offset) on the drive's loop.
+- ``drive/``: the emulated drives, one job a module: ``node`` (the CiA 301 node,
+  ``canopen.LocalNode`` from ``drive402.eds``: SDO checked against the EDS with the standard's
+  aborts, NMT resets), ``dictionary`` (SDO hooks, PDOs, heartbeat consumer), ``interpolation``
+  (CSP, CSV, CST between SYNCs), ``reactions`` (faults, EMCY, ramps, the holding brake),
+  ``profiles`` (profile position, profile velocity and homing), ``emulator`` (``DriveEmulator``:
+  state machine, modes, the 400 us loop), ``station`` (``DriveStation``: six drives behind the
+  frame check), ``server`` (the six drives and the plant served to a master of the user's own on
+  any python-can bus, ``waiter hil drives``, paced to 400 us, in bounded memory) and ``cli`` (the
+  options and command of ``waiter hil drives``).
 - ``master``: canopen's ``Network`` + ``BaseNode402`` + ``SyncProducer``: SDO configuration,
   state machine, cyclic setpoints and feedback, the watch of every drive (quick stop of all).
 - ``runner``: lock-step (and wall-clock paced) cycles of bus, drives and plant; ``MasterRig``:
   the master alone on a real bus, paced, its frames received in a thread.
 - ``replay``: a plan or a CAN log through the drives, with the trace, hil.json and the log;
   ``replay_plan_master_only`` for ``hil replay --no-emulators``.
-- ``drives_server``: the six drives and the plant served to a master of the user's own on any
-  python-can bus (``waiter hil drives``), paced to 400 us, in bounded memory.
-- ``drives_cli``: the options and command of ``waiter hil drives``.
 - ``bridge``: a python-can-remote bridge in its own process on a free port (``RemoteBridge``), and
   the real-time priorities of a bench's processes.
 - ``plots``: a replay's figures: tracking error through CAN (against a direct run) and the

@@ -41,7 +41,7 @@ order, in the calling thread. A master's SDO request is therefore answered befor
   setpoints) so that handlers never run in the middle of it. ``receive_error`` is set when the
   interface fails (an adapter unplugged, a bridge gone).
 - ``receive(side, msg)`` is the public entry for a frame from a bus the caller reads itself
-  (``hil.drives_server``): recorded, then handed to ``side``'s handler.
+  (``hil.drive.server``): recorded, then handed to ``side``'s handler.
 """
 from __future__ import annotations
 
@@ -263,7 +263,7 @@ class Link:
         receive_thread: on a python-can bus, receive in a ``can.Notifier`` thread per side
             (module docstring) instead of polling after each transmission.
         caller_receives: the caller reads its python-can bus itself and hands frames to
-            ``receive`` (``hil.drives_server``): no polling after each transmission either.
+            ``receive`` (``hil.drive.server``): no polling after each transmission either.
     """
 
     def __init__(self, config: BusConfig, clock: Callable[[], float], faults=None, wall_clock: bool = False,

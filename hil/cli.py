@@ -75,7 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _bus_options(p)
     p.set_defaults(func=cmd_busload)
 
-    from .drives_cli import register_drives
+    from .drive.cli import register_drives
 
     register_drives(hsub)  # waiter hil drives: the emulated drives for a master of your own
 

@@ -61,7 +61,7 @@ from waiter_env.control import CascadedPDGains
 from waiter_env.errors import WaiterError
 
 from . import cia402
-from .drive import pdo_codec
+from .drive.dictionary import pdo_codec
 from .units import (ACCEL_UNIT_RAD_S2, EDS_PATH, EMCY_BUS_OFF_RECOVERED, EMCY_HEARTBEAT, POSITION_UNIT_RAD,
                     RATED_TORQUE_FRACTION, VELOCITY_UNIT_RAD_S, to_increments, INT16_MIN, INT16_MAX)
 

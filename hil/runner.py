@@ -36,7 +36,7 @@ from waiter_env.plant.simulation import Plant, PlantConfig
 
 from .bus import BusConfig, Link
 from .busload import bus_load, check_bus_load
-from .drive import DriveStation
+from .drive.station import DriveStation
 from .faults import FaultConfig, FrameFaults
 from .master import DriveSettings, Master, MasterError, cyclic_frame_bytes
 from .units import object_dictionaries

@@ -15,9 +15,10 @@ from hypothesis import strategies as st
 
 from hil import cia402
 from hil.bus import BusConfig, Link
-from hil.drive import (ABORT_INCOMPATIBLE, ABORT_MAX_BELOW_MIN, ABORT_NO_SUBINDEX, ABORT_NOT_IN_OD,
-                       ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH, ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE_HIGH,
-                       ABORT_VALUE_LOW, ABORT_VALUE_RANGE, DriveStation)
+from hil.drive import DriveStation
+from hil.drive.node import (ABORT_INCOMPATIBLE, ABORT_MAX_BELOW_MIN, ABORT_NO_SUBINDEX, ABORT_NOT_IN_OD,
+                            ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH, ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE_HIGH,
+                            ABORT_VALUE_LOW, ABORT_VALUE_RANGE)
 from hil.units import (EMCY_DRIVE_HARDWARE, EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT, EMCY_SYNC, object_dictionaries)
 from waiter_env.control import CascadedPDGains
 

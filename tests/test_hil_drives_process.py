@@ -341,7 +341,7 @@ def test_trace_ring_keeps_whole_run_figures_exact():
     """The drives server's trace keeps only its last chunks, but what it folds away still counts:
     steps, saturated steps, torque ratio, joint extremes and cup maxima equal those of the whole
     run; the timing series' percentiles match numpy's to the 1 us bin."""
-    from hil import drives_server as ds
+    from hil.drive import server as ds
 
     rng = np.random.default_rng(0)
     n, chunk = 6, ds.CHUNK_STEPS

@@ -12,8 +12,9 @@ from canopen.profiles.p402 import BaseNode402
 
 from hil import cia402
 from hil.bus import BusConfig, Link
-from hil.drive import ABORT_VALUE_HIGH, ABORT_VALUE_LOW, ABORT_VALUE_RANGE, DriveStation
-from hil.profiles import EMCY_REFERENCE_LIMIT
+from hil.drive import DriveStation
+from hil.drive.node import ABORT_VALUE_HIGH, ABORT_VALUE_LOW, ABORT_VALUE_RANGE
+from hil.drive.profiles import EMCY_REFERENCE_LIMIT
 from hil.units import object_dictionaries
 from waiter_env.control import CascadedPDGains
 

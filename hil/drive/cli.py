@@ -74,7 +74,7 @@ def register_drives(hsub: argparse._SubParsersAction) -> None:
 def _realtime(priority: int) -> None:
     import os
 
-    from .drives_server import DrivesServerError
+    from .server import DrivesServerError
 
     if not 1 <= priority <= 99:
         raise DrivesServerError(f"--realtime must be 1..99, got {priority}")
@@ -87,7 +87,7 @@ def _realtime(priority: int) -> None:
 
 
 def _cycle_s(cycle_ms: float, dt_s: float) -> float:
-    from .drives_server import DrivesServerError
+    from .server import DrivesServerError
 
     steps = round(cycle_ms * 1e-3 / dt_s)
     if steps < 1 or abs(steps * dt_s - cycle_ms * 1e-3) > 1e-9 or cycle_ms > 25.5:
@@ -98,9 +98,9 @@ def _cycle_s(cycle_ms: float, dt_s: float) -> float:
 
 def _drive_faults(specs) -> tuple:
     """``drive:NODE@T`` specs (hil.faults' syntax); frame and bus faults belong to a master's side."""
-    from .drives_server import DrivesServerError
-    from .faults import parse_fault_specs
-    from .runner import NODE_IDS
+    from .server import DrivesServerError
+    from ..faults import parse_fault_specs
+    from ..runner import NODE_IDS
 
     config = parse_fault_specs(specs, 0)
     if config.frames or config.bus_off_s is not None:
@@ -115,8 +115,8 @@ def cmd_drives(args) -> int:
     from waiter_env.console import json_line
     from waiter_env.scenario import load_scenario
 
-    from .drives_server import DrivesServerError, ServeConfig, print_ready, serve_drives, warn_stall
-    from .master import DriveSettings
+    from .server import DrivesServerError, ServeConfig, print_ready, serve_drives, warn_stall
+    from ..master import DriveSettings
 
     scenario = with_truth_seed(load_scenario(args.scenario), args)
     if args.nice:

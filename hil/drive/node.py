@@ -1,5 +1,5 @@
 """The drive's CANopen node (CiA 301): canopen's ``LocalNode`` and ``SdoServer`` with the checks
-the standard asks of a device's SDO server and NMT slave (``hil.drive`` builds the CiA 402 drive
+the standard asks of a device's SDO server and NMT slave (``emulator`` builds the CiA 402 drive
 on it).
 
 - ``DriveNode``: every SDO download validated against the EDS (sub-index, LowLimit/HighLimit,

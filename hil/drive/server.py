@@ -2,7 +2,7 @@
 user's own on any python-can bus, paced to wall-clock time.
 
 The station is what ``hil replay`` builds minus the master: the PyBullet plant (arm, tray, cups)
-and six ``hil.drive.DriveEmulator`` on one ``Link``. The drives come up commissioned for their
+and six ``hil.drive.emulator.DriveEmulator`` on one ``Link``. The drives come up commissioned for their
 axes from the scenario, as a real drive ships tuned to its motor (``commission``): gains and
 inertia (0x2010-0x2014), rated and maximum torque (0x6076, 0x6072), position limits (0x607D) and
 the joint's velocity limit as the maximum profile velocity (0x607F),
@@ -57,13 +57,14 @@ from waiter_env.checks import outcome_checks
 from waiter_env.control import CascadedPDGains, ControlError, default_gains
 from waiter_env.errors import WaiterError
 
-from .bus import LOG_SUFFIXES, BusConfig, BusConfigError, Link
-from .drive import SYNC_COB_ID, DriveStation
-from .master import DriveSettings
-from .replay import run_figures
-from .runner import NODE_IDS
-from .units import (ACCEL_UNIT_RAD_S2, POSITION_UNIT_RAD, RATED_TORQUE_FRACTION, VELOCITY_UNIT_RAD_S,
-                    object_dictionaries, to_increments)
+from ..bus import LOG_SUFFIXES, BusConfig, BusConfigError, Link
+from ..master import DriveSettings
+from ..replay import run_figures
+from ..runner import NODE_IDS
+from ..units import (ACCEL_UNIT_RAD_S2, POSITION_UNIT_RAD, RATED_TORQUE_FRACTION, VELOCITY_UNIT_RAD_S,
+                     object_dictionaries, to_increments)
+from .dictionary import SYNC_COB_ID
+from .station import DriveStation
 
 STEPS_PER_CUP_SAMPLE = 25  # the cups are sampled every 10 ms of plant time, as the runner does
 CHUNK_STEPS = 2_500        # the trace grows in chunks of 1 s of plant time (one chunk's fold: < 0.5 ms)
@@ -805,7 +806,7 @@ class DriveServer:
         summary["truth"] = self.scenario.truth_report()
         write_json(out_dir / "hil.json", summary)
         if plots:
-            from .plots import plot_replay
+            from ..plots import plot_replay
 
             plot_replay(trace, out_dir, None, summary["drive_events"], None, NODE_IDS)
 
