@@ -31,7 +31,8 @@ from tqdm import tqdm  # noqa: E402
 from hil.busload import BusLoadWarning  # noqa: E402
 from hil.bridge import RemoteBridge  # noqa: E402
 from hil.busload import DEFAULT_CYCLE_S  # noqa: E402
-from hil.runner import HilConfig, HilRig, cycle_jitter_stats, jitter_stats  # noqa: E402
+from hil.loop import cycle_jitter_stats, jitter_stats  # noqa: E402
+from hil.runner import HilConfig, HilRig  # noqa: E402
 from waiter_env.plant.backend import SimBackend  # noqa: E402
 from waiter_env.scenario import load_scenario  # noqa: E402
 from waiter_env.trajectory import Trajectory, rest_to_rest_along_path  # noqa: E402

@@ -21,10 +21,13 @@ Modules, one job each:
   state machine, cyclic setpoints and feedback, the watch of every drive (quick stop of all).
 - ``runner``: lock-step (and wall-clock paced) cycles of bus, drives and plant; ``MasterRig``:
   the master alone on a real bus, paced, its frames received in a thread.
+- ``loop``: what the three run loops (``HilRig``, ``MasterRig``, ``drive.server.DriveServer``)
+  share: one ``Pacer``, one ``Trace`` (bounded when asked), the timing ``Series``; the CAN log's
+  path is ``bus.can_log_path``.
 - ``replay``: a plan or a CAN log through the drives, with the trace, hil.json and the log;
   ``replay_plan_master_only`` for ``hil replay --no-emulators``.
-- ``bridge``: a python-can-remote bridge in its own process on a free port (``RemoteBridge``), and
-  the real-time priorities of a bench's processes.
+- ``bridge``: a python-can-remote bridge in its own process on a free port (``RemoteBridge``) or
+  in this one (``start_bridge``), and the real-time priorities of a bench's processes.
 - ``plots``: a replay's figures: tracking error through CAN (against a direct run) and the
   drives' CiA 402 states over time.
 - ``faults``: dropped, delayed, duplicated, corrupted frames; drive faults; master bus-off.

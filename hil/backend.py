@@ -109,7 +109,6 @@ class HilBackend:
             if self._mode != rig.config.settings.mode:
                 for node in rig.master.nodes:
                     node.sdo[0x6060].raw = self._mode
-        start = len(rig.trace.q)
         for i in range(k):
             if self._phase == 0:
                 rig.begin_cycle(knot(i + 2 * n))
@@ -117,8 +116,7 @@ class HilBackend:
             self._phase = (self._phase + 1) % n
             if self._phase == 0:
                 rig.end_cycle()
-        tr = rig.trace
-        q, qd, tau = (np.array(a[start:]) for a in (tr.q, tr.qd, tr.tau_nm))
+        q, qd, tau = rig.trace.recent_steps(k)
         saturated = np.abs(tau) >= self.plant.tau_max_nm
         self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
         return StepBlock(q, qd, tau, saturated)

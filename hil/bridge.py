@@ -5,6 +5,10 @@
 and returns once it listens; its ``url`` is what ``--channel`` and ``can.Bus(url,
 interface="remote")`` take. ``close()`` (or the end of a ``with`` block) stops it. The tests, the
 soak (``benchmarks/drives_soak.py``) and ``benchmarks/hil.py`` start their bridges through it.
+
+``start_bridge`` serves the same bridge in this process instead (``waiter hil drives --bridge``),
+and ``Cork`` holds a python-can-remote bus's frames of one loop step back to leave in one TCP
+segment.
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 
@@ -102,3 +107,58 @@ class RemoteBridge:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def start_bridge(host: str, port: int, channel: str):
+    """python-can-remote's server on a virtual ``channel`` in this process (its threads), or a
+    one-line BridgeError (port in use, ...)."""
+    try:
+        from can_remote import RemoteServer
+    except ImportError:
+        raise BridgeError("--bridge needs python-can-remote (pip install python-can-remote)") from None
+    import logging
+
+    logging.getLogger("can_remote").setLevel(logging.WARNING)
+    try:
+        server = RemoteServer(host, port, channel=channel, interface="virtual")
+    except OSError as exc:
+        raise BridgeError(f"--bridge {host}:{port}: cannot listen there: {exc.strerror or exc}") from None
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True,
+                              name="can-remote-bridge")
+    thread.start()
+    return server
+
+
+class Cork:
+    """TCP_CORK on a python-can-remote bus's socket (through python-can's public ``fileno``): the
+    frames the drives send within one loop step (six TPDOs after a SYNC) leave in one TCP segment
+    instead of one each, which spares the loopback path and the bridge a wake-up per frame (the
+    drives' sends were a third of the station's time at a 2 ms cycle). No-op on other interfaces."""
+
+    def __init__(self, bus, interface: str):
+        self._sock, self.held = None, False
+        if interface == "remote":
+            try:
+                self._sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_STREAM)  # a dup: closed here
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
+            except (OSError, AttributeError, NotImplementedError):
+                self._sock = None
+
+    def hold(self) -> None:
+        if self._sock is not None and not self.held:
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
+            self.held = True
+
+    def flush(self) -> None:
+        if self.held:
+            self.held = False
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
+
+    def close(self) -> None:
+        if self._sock is not None:
+            try:
+                self.flush()
+            except OSError:
+                pass
+            self._sock.close()
+            self._sock = None

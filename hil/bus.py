@@ -74,6 +74,15 @@ class BusConfigError(WaiterError, ValueError):
     """A bus configuration that cannot be opened or used."""
 
 
+def can_log_path(can_log: str | Path | None, out_dir: str | Path | None = None) -> Path:
+    """The CAN log's path: ``can_log``, or ``out_dir``/hil.log; its suffix picks the format
+    (LOG_SUFFIXES: candump .log, .asc, .blf), another one is a BusConfigError."""
+    path = Path(can_log) if can_log else Path(out_dir) / "hil.log"
+    if path.suffix not in LOG_SUFFIXES:
+        raise BusConfigError(f"CAN log {path}: unsupported suffix {path.suffix!r} (use {', '.join(LOG_SUFFIXES)})")
+    return path
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """Which bus, how fast, which cycle.
@@ -555,9 +564,7 @@ class Link:
     def write_log(self, path: str | Path) -> Path:
         """Write every frame that was on the wire to ``path`` (.log candump, .asc or .blf),
         atomically: absolute timestamps, Tx for the master's frames and Rx for the others'."""
-        path = Path(path)
-        if path.suffix not in LOG_SUFFIXES:
-            raise BusConfigError(f"CAN log {path}: unsupported suffix {path.suffix!r} (use {', '.join(LOG_SUFFIXES)})")
+        path = can_log_path(path)
         with atomic_path(path) as tmp:
             writer = can.Logger(str(tmp))
             try:

@@ -33,7 +33,9 @@ from waiter_env.checks import outcome_checks
 from waiter_env.errors import WaiterError
 
 from .busload import BusLoadWarning
-from .runner import NODE_IDS, HilConfig, HilRig, cycle_jitter_stats, jitter_stats
+from .bus import can_log_path
+from .loop import cycle_jitter_stats, jitter_stats
+from .runner import NODE_IDS, HilConfig, HilRig
 from .safety import check_plan
 
 DRIVE_SERVICES = (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)
@@ -140,7 +142,7 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
     figures of ``hil.plots``: hil_tracking.png, against the run ``waiter run`` wrote to the folder
     ``compare_run`` if given, and hil_drive_states.png."""
     out_dir = Path(out_dir)
-    log_path = _log_path(can_log, out_dir)
+    log_path = can_log_path(can_log, out_dir)
     if compare_run is not None:
         missing = [name for name in ("run_trace.npz", "run.json") if not (Path(compare_run) / name).is_file()]
         if missing:
@@ -173,15 +175,6 @@ def replay_plan(scenario, plan, out_dir, config: HilConfig = HilConfig(), can_lo
 
         plot_replay(trace, out_dir, plan.t_e, summary["drive_events"], compare_run, NODE_IDS)
     return ReplayResult(out_dir, summary, trace)
-
-
-def _log_path(can_log: str | None, out_dir: Path) -> Path:
-    from .bus import LOG_SUFFIXES, BusConfigError
-
-    path = Path(can_log) if can_log else out_dir / "hil.log"
-    if path.suffix not in LOG_SUFFIXES:
-        raise BusConfigError(f"CAN log {path}: unsupported suffix {path.suffix!r} (use {', '.join(LOG_SUFFIXES)})")
-    return path
 
 
 def read_log(path: str | Path) -> list[can.Message]:
@@ -294,8 +287,7 @@ def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=
     open_cycle = [False]
 
     def close_cycle():
-        rig.end_cycle()
-        tr.position_actual.append(feedback.copy())
+        rig.end_cycle(feedback)
         open_cycle[0] = False
 
     def step_to(target):
@@ -320,7 +312,7 @@ def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=
                         rig.link.start_run()
                     targets[len(sync_steps)] = latest.copy()
                     sync_steps.append(rig.plant.steps)
-                    tr.cycle_t_s.append(rig.plant.steps * rig.dt_s)
+                    rig.mark_cycle()
                     open_cycle[0] = True
                 elif 0x301 <= cid <= 0x300 + max(NODE_IDS) and len(msg.data) == 8:
                     latest[cid - 0x301] = struct.unpack_from("<i", bytes(msg.data))[0] * POSITION_UNIT_RAD
@@ -335,14 +327,14 @@ def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=
                 if open_cycle[0]:
                     step_to(sync_steps[-1] + n)
                 else:
-                    rig.trace.cycle_t_s.append(rig.plant.steps * rig.dt_s)  # cycles without a SYNC
+                    rig.mark_cycle()  # cycles without a SYNC
                     sync_steps.append(rig.plant.steps)
                     open_cycle[0] = True
         if plan is not None:
             idx = np.minimum(np.arange(1, rig.plant.steps + 1), len(plan.q) - 1)
-            tr.q_ref[:] = list(plan.q[idx])
+            tr.q_ref = plan.q[idx]
         else:
-            tr.q_ref[:] = list(_log_q_ref(sync_steps, targets, rig.plant.steps, len(NODE_IDS)))
+            tr.q_ref = _log_q_ref(sync_steps, targets, rig.plant.steps, len(NODE_IDS))
     except WaiterError as exc:
         error = str(exc)
     try:
@@ -356,7 +348,7 @@ def replay_log(scenario, log_file, out_dir, config: HilConfig = HilConfig(), q0=
                                            model.q_min_rad, model.q_max_rad, summary.get("saturated_steps", 0),
                                            drive_faults=len(summary["drive_faults"]), error=error)
         summary["ok"] = all(c["ok"] for c in summary["checks"].values())
-        trace = write_outputs(rig, out_dir, _log_path(can_log, out_dir), summary)
+        trace = write_outputs(rig, out_dir, can_log_path(can_log, out_dir), summary)
     finally:
         rig.close()
     return ReplayResult(out_dir, summary, trace)
@@ -377,7 +369,7 @@ def replay_plan_master_only(scenario, plan, out_dir, config: HilConfig, can_log:
     from .units import EMCY_NO_ERROR
 
     out_dir = Path(out_dir)
-    log_path = _log_path(can_log, out_dir)
+    log_path = can_log_path(can_log, out_dir)
     model = scenario.robot_model(friction=False)
     rig, cycles, warned = _checked_rig(plan, scenario, config,
                                        lambda: MasterRig(scenario, config, plan.q[0], wait_s=wait_s))

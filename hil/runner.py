@@ -38,6 +38,7 @@ from .bus import BusConfig, Link
 from .busload import bus_load, check_bus_load
 from .drive.station import DriveStation
 from .faults import FaultConfig, FrameFaults
+from .loop import Pacer, Trace
 from .master import DriveSettings, Master, MasterError, cyclic_frame_bytes
 from .units import object_dictionaries
 
@@ -94,28 +95,6 @@ class HilConfig:
 CUP_SAMPLE_CYCLES = 5  # the cups' slip is sampled every 5 bus cycles (10 ms): it costs a tenth of a cycle
 
 
-@dataclass
-class Trace:
-    """What happened: per plant step (t_s, q, qd, tau_nm, q_ref), per bus cycle (cycle_t_s,
-    statusword, position_actual as the master received it) and every CUP_SAMPLE_CYCLES cycles
-    (cup_t_s, cup_slip_m in the tray's plane, cup_sink_m along -z of E); SI units."""
-
-    t_s: list = field(default_factory=list)
-    q: list = field(default_factory=list)
-    qd: list = field(default_factory=list)
-    tau_nm: list = field(default_factory=list)
-    q_ref: list = field(default_factory=list)
-    cycle_t_s: list = field(default_factory=list)
-    statusword: list = field(default_factory=list)
-    position_actual: list = field(default_factory=list)
-    cup_t_s: list = field(default_factory=list)
-    cup_slip_m: list = field(default_factory=list)
-    cup_sink_m: list = field(default_factory=list)
-
-    def arrays(self) -> dict:
-        return {k: np.asarray(v, float if k != "statusword" else np.int64) for k, v in self.__dict__.items()}
-
-
 class HilRig:
     """Plant, six drives, the master and the bus for one run (``close()`` when done).
 
@@ -150,7 +129,10 @@ class HilRig:
             self.master = Master(self.link, NODE_IDS, scenario.limits.tau_max_nm, model.q_min_rad, model.q_max_rad,
                                  cycle, ods)
         self.gains = gains if gains is not None else default_gains(model, self.plant.q0, self.dt_s)
-        self.trace = Trace()
+        # the whole run (``loop.Trace``): per step, per cycle (statusword, position actual), the cups
+        self.trace = Trace(len(NODE_IDS), self.plant.cups.count, dt_s=self.dt_s)
+        self.cycles = 0
+        self._cycle_t_s = 0.0
         self.jitter_s: list[float] = []
         self.cycle_starts_s: list[float] = []
         self.overruns = 0
@@ -181,10 +163,10 @@ class HilRig:
         self.master.send_setpoints(*second)
         self.link.start_run()
 
-    def cycle(self, setpoint, q_ref_block=None) -> None:
+    def cycle(self, setpoint) -> None:
         """One bus cycle: SYNC, feedback, the next setpoint (q, qd, tau), then the drives' loops."""
         self.begin_cycle(setpoint)
-        self.inner_steps(self.steps_per_cycle, q_ref_block)
+        self.inner_steps(self.steps_per_cycle)
         self.end_cycle()
 
     def begin_cycle(self, setpoint) -> None:
@@ -196,34 +178,30 @@ class HilRig:
             master.sync()
             if setpoint is not None and not master.stopping and "master" not in self.link.bus_off:
                 master.send_setpoints(*setpoint)
-        self.trace.cycle_t_s.append(self.plant.steps * self.dt_s)
+        self.mark_cycle()
 
-    def end_cycle(self) -> None:
-        """Record the cycle's drive states (and, every few cycles, the cups) once its steps ran."""
-        self._record_cycle()
+    def mark_cycle(self) -> None:
+        """A bus cycle begins now (its time in the trace)."""
+        self.cycles += 1
+        self._cycle_t_s = self.plant.steps * self.dt_s
 
-    def inner_steps(self, n: int, q_ref_block=None) -> None:
-        plant, station, tr = self.plant, self.station, self.trace
-        for i in range(n):
+    def end_cycle(self, position_actual=None) -> None:
+        """Record the cycle's drive states and position actual (the master's, or as given; NaN
+        without either) and, every few cycles, the cups, once its steps ran."""
+        plant = self.plant
+        if position_actual is None:
+            position_actual = self.master.position_actual_rad if self.master is not None else np.nan
+        self.trace.cycle(self._cycle_t_s, [d.sm.statusword for d in self.station.drives], position_actual)
+        if plant.cups.count and self.cycles % CUP_SAMPLE_CYCLES == 1:
+            self.trace.cup(plant.steps * self.dt_s, plant.cup_slip_m(), plant.cup_sink_m())
+
+    def inner_steps(self, n: int) -> None:
+        plant, station, tr, dt = self.plant, self.station, self.trace, self.dt_s
+        for _ in range(n):
             tau = station.step(plant._q, plant._qd)
             plant.step(tau)
             self.link.tick()
-            tr.t_s.append(plant.steps * self.dt_s)
-            tr.q.append(plant._q)
-            tr.qd.append(plant._qd)
-            tr.tau_nm.append(plant.tau_applied_nm)
-            if q_ref_block is not None:
-                tr.q_ref.append(q_ref_block[i])
-
-    def _record_cycle(self) -> None:
-        tr = self.trace
-        tr.statusword.append([d.sm.statusword for d in self.station.drives])
-        if self.master is not None:
-            tr.position_actual.append(self.master.position_actual_rad.copy())
-        if self.plant.cups.count and len(tr.cycle_t_s) % CUP_SAMPLE_CYCLES == 1:
-            tr.cup_t_s.append(self.plant.steps * self.dt_s)
-            tr.cup_slip_m.append(self.plant.cup_slip_m())
-            tr.cup_sink_m.append(self.plant.cup_sink_m())
+            tr.step(plant.steps * dt, plant._q, plant._qd, plant.tau_applied_nm)
 
     def _inject_due(self) -> None:
         now = self.plant_time_s()
@@ -268,76 +246,33 @@ class HilRig:
             k = min(k, m - 1)
             return plan.q[k], plan.qd[k], plan.tau_ff[k]
 
-        idx = np.minimum(np.arange(cycles * n + 1), m - 1)
-        q_ref = plan.q[idx]
         t0 = time.perf_counter()
-        pace = None
+        pace, first = None, None
         try:
             self.start(sample(0), sample(n))
             self.setup_wall_s = time.perf_counter() - t0
-            pace = _Pacer(n * self.dt_s) if self.config.paced else None
+            first = self.plant.steps
+            pace = Pacer(n * self.dt_s, starts=[]) if self.config.paced else None
             for j in range(cycles):
                 if pace is not None:
                     pace.wait(j)
-                self.cycle(sample((j + 2) * n), q_ref[j * n + 1:(j + 1) * n + 1])
+                    pace.start(j)
+                self.cycle(sample((j + 2) * n))
                 if pace is not None:
                     pace.done(j)
                 if progress is not None:
                     progress.update(1)
         finally:
+            if first is not None:  # the plan's reference at each step the plan's cycles ran (not the settling's)
+                self.trace.q_ref = plan.q[np.minimum(np.arange(first + 1, self.plant.steps + 1) - first, m - 1)]
             if pace is not None:
-                self.jitter_s, self.overruns, self.cycle_starts_s = pace.lateness_s, pace.overruns, pace.starts_s
+                self.jitter_s, self.overruns, self.cycle_starts_s = pace.lateness, pace.overruns, pace.starts
             self.finish()
 
     def close(self) -> None:
         self.link.close()
         if self._owns_plant:
             self.plant.close()
-
-
-class _Pacer:
-    """Wall-clock pacing of bus cycles: sleep to each cycle's start, record how late it began."""
-
-    def __init__(self, cycle_s: float):
-        self.cycle_s = cycle_s
-        self.t0 = time.perf_counter()
-        self.lateness_s: list[float] = []
-        self.starts_s: list[float] = []
-        self.overruns = 0
-
-    def wait(self, j: int) -> None:
-        target = self.t0 + j * self.cycle_s
-        while True:
-            remaining = target - time.perf_counter()
-            if remaining <= 0:
-                break
-            if remaining > 2e-4:
-                time.sleep(remaining - 1e-4)
-        now = time.perf_counter()
-        self.starts_s.append(now)
-        self.lateness_s.append(now - target)
-
-    def done(self, j: int) -> None:
-        if time.perf_counter() > self.t0 + (j + 1) * self.cycle_s:
-            self.overruns += 1
-
-
-def cycle_jitter_stats(starts_s, cycle_s: float) -> dict:
-    """Cycle-to-cycle jitter: |period - cycle| of consecutive cycle starts, p50, p99 and max in us."""
-    if len(starts_s) < 2:
-        return {"periods": 0}
-    a = np.abs(np.diff(np.asarray(starts_s)) - cycle_s) * 1e6
-    return {"periods": int(a.size), "p50_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
-            "max_us": float(a.max())}
-
-
-def jitter_stats(lateness_s) -> dict:
-    """Median, p99 and max of the cycles' start lateness against the fixed schedule, in us."""
-    if not len(lateness_s):
-        return {"cycles": 0}
-    a = np.asarray(lateness_s) * 1e6
-    return {"cycles": int(a.size), "median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
-            "max_us": float(a.max())}
 
 
 class MasterRig:
@@ -397,10 +332,8 @@ class MasterRig:
             node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         self.master.confirm_timeout_s = SDO_TIMEOUT_S
         self.gains = gains if gains is not None else default_gains(model, np.asarray(q0, float), self.dt_s)
-        self.cycle_t_s: list[float] = []
-        self.statusword: list[list[int]] = []
-        self.position_actual: list[np.ndarray] = []
-        self.setpoint_q: list[np.ndarray] = []
+        # per bus cycle, as the master saw it (``loop.Trace``, with the plan's setpoint); no plant here
+        self.trace = Trace(len(NODE_IDS), dt_s=self.dt_s, setpoints=True)
         self.lateness_s: list[float] = []
         self.cycle_starts_s: list[float] = []
         self.overruns = 0
@@ -494,20 +427,16 @@ class MasterRig:
             self._hold = sample(n)
             self.setup_wall_s = time.perf_counter() - t0
             start = self._run_t0 = max(time.perf_counter(), self._next_s)
+            # never spinning (the receive thread needs the GIL); more than half a cycle late: re-based
+            pace = Pacer(cycle, start, lateness=self.lateness_s, starts=self.cycle_starts_s,
+                         rebase_late_s=0.5 * cycle, coarse_s=2e-3, early_s=5e-4, spin=False)
             for j in range(cycles):
-                target = start + j * cycle
-                while (remaining := target - time.perf_counter()) > 0:
-                    time.sleep(remaining if remaining < 2e-3 else remaining - 5e-4)
-                now = time.perf_counter()
-                late = now - target
-                self.lateness_s.append(late)
-                self.cycle_starts_s.append(now)
-                if late > 0.5 * cycle:  # behind: re-base rather than send the missed SYNCs in a burst
-                    start += late
-                    self.rebased += 1
+                pace.wait(j)
+                pace.start(j)
+                self.rebased = pace.rebased
                 self._cycle(sample((j + 2) * n), plan.q[min(j * n, m - 1)])
-                if time.perf_counter() > start + (j + 1) * cycle:
-                    self.overruns += 1
+                pace.done(j)
+                self.overruns = pace.overruns
                 if progress is not None:
                     progress.update(1)
                 if self.link.receive_error is not None and self.master.stopping:
@@ -524,10 +453,8 @@ class MasterRig:
             if setpoint is not None and not self.master.stopping and "master" not in self.link.bus_off:
                 self.master.send_setpoints(*setpoint)
                 self._hold = setpoint
-            self.cycle_t_s.append(self.run_time_s())
-            self.statusword.append([int(node.tpdo_values.get(0x6041, 0)) for node in self.master.nodes])
-            self.position_actual.append(self.master.position_actual_rad.copy())
-            self.setpoint_q.append(np.asarray(q_plan, float).copy())
+            self.trace.cycle(self.run_time_s(), [int(node.tpdo_values.get(0x6041, 0)) for node in self.master.nodes],
+                             self.master.position_actual_rad, q_plan)
         self._next_s = time.perf_counter() + self.config.bus.cycle_s
 
     def finish(self) -> None:
@@ -546,15 +473,9 @@ class MasterRig:
 
     def trace_arrays(self) -> dict:
         """Per bus cycle, as the master saw it: cycle_t_s, statusword, position_actual (the drives'
-        latest answer), setpoint_q (the plan at that cycle's SYNC); no per-step keys (no plant here)."""
-        n = len(NODE_IDS)
-        empty = np.zeros((0, n))
-        return {"t_s": np.zeros(0), "q": empty, "qd": empty, "tau_nm": empty, "q_ref": empty,
-                "cycle_t_s": np.asarray(self.cycle_t_s, float),
-                "statusword": np.asarray(self.statusword, np.int64).reshape(-1, n),
-                "position_actual": np.asarray(self.position_actual, float).reshape(-1, n),
-                "setpoint_q": np.asarray(self.setpoint_q, float).reshape(-1, n),
-                "cup_t_s": np.zeros(0), "cup_slip_m": np.zeros((0, 0)), "cup_sink_m": np.zeros((0, 0))}
+        latest answer), setpoint_q (the plan at that cycle's SYNC); the per-step keys are empty (no
+        plant here)."""
+        return self.trace.arrays()
 
     def close(self) -> None:
         self.link.close()

@@ -341,12 +341,12 @@ def test_trace_ring_keeps_whole_run_figures_exact():
     """The drives server's trace keeps only its last chunks, but what it folds away still counts:
     steps, saturated steps, torque ratio, joint extremes and cup maxima equal those of the whole
     run; the timing series' percentiles match numpy's to the 1 us bin."""
-    from hil.drive import server as ds
+    from hil import loop
 
     rng = np.random.default_rng(0)
-    n, chunk = 6, ds.CHUNK_STEPS
+    n, chunk = 6, loop.CHUNK_STEPS
     tau_max = np.full(n, 10.0)
-    tr = ds._Trace(n, tau_max, keep_s=chunk * 4e-4, dt_s=4e-4, n_cups=4)  # keeps two chunks at most
+    tr = loop.Trace(n, 4, dt_s=4e-4, keep_s=chunk * 4e-4, tau_max_nm=tau_max)  # keeps two chunks at most
     total = int(3.5 * chunk)
     q = rng.normal(size=(total, n)).cumsum(axis=0) * 1e-3
     tau = rng.normal(scale=4.0, size=(total, n))
@@ -365,7 +365,7 @@ def test_trace_ring_keeps_whole_run_figures_exact():
     assert np.allclose(np.maximum(f["torque_ratio"], np.abs(kept["tau_nm"]).max(axis=0) / 10.0),
                        np.abs(tau).max(axis=0) / 10.0)
     assert tr.max_slip_m.max() > kept["cup_slip_m"][:1].max()
-    series = ds._Series(1000)
+    series = loop.Series(1000)
     values = rng.exponential(scale=300e-6, size=5500)
     for v in values:
         series.append(v)

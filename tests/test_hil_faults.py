@@ -41,7 +41,7 @@ def test_one_dropped_rpdo_is_bridged_by_extrapolation(scenario, plan, clean):
     d = drive(rig, 2)
     assert d.counters.missed_cycles == 1 and d.sm.state == "SWITCH ON DISABLED"  # normal end
     assert not [e for e in rig.station.events() if e.code]
-    err = np.abs(np.array(rig.trace.q) - np.array(clean.trace.q)).max()
+    err = np.abs(rig.trace.arrays()["q"] - clean.trace.arrays()["q"]).max()
     assert 0 < err < 1e-4
     rig.close()
 
@@ -71,7 +71,7 @@ def test_delayed_rpdos_arrive_a_cycle_late(scenario, plan, clean):
     d = drive(rig, 1)
     assert d.counters.missed_cycles == 1  # the first delayed cycle has no setpoint; then stale by one
     assert rig.faults.record.counts() == {"delay": 2 * 26}  # 0.1 .. 0.2 s at 4 ms
-    lag = np.abs(np.array(rig.trace.q)[:, 0] - np.array(clean.trace.q)[:, 0]).max()
+    lag = np.abs(rig.trace.arrays()["q"][:, 0] - clean.trace.arrays()["q"][:, 0]).max()
     assert 1e-7 < lag < 1e-3 and d.sm.state == "SWITCH ON DISABLED"
     rig.close()
 
@@ -80,7 +80,7 @@ def test_duplicated_frames_change_nothing(scenario, plan, clean):
     rig = run(scenario, plan, ["duplicate:0x304,0x404"])
     duplicates = rig.faults.record.counts()["duplicate"]
     assert duplicates > 200 and drive(rig, 4).counters.rpdos == drive(clean, 4).counters.rpdos + duplicates
-    assert np.array_equal(np.array(rig.trace.q), np.array(clean.trace.q))
+    assert np.array_equal(rig.trace.arrays()["q"], clean.trace.arrays()["q"])
     rig.close()
 
 

@@ -177,7 +177,7 @@ def test_bus_layer_uses_public_python_can_only_and_runs_on_python_cans_virtual_b
         rig = make_rig(scenario, plan.q[0], HilConfig(bus=bus, settle_s=0.02))
         rig.run_plan(plan)
         assert rig.master.error is None and rig.link.stats.on_wire > 500
-        traces.append(np.array(rig.trace.q))
+        traces.append(rig.trace.arrays()["q"])
         rig.close()
     assert np.array_equal(*traces)
 

@@ -27,12 +27,12 @@ is one in which the drives extrapolated.
 
 Outputs (``write_outputs``, all atomic): the CAN log (candump ``.log`` by default, streamed to a
 temporary file while idle and renamed at the end), ``hil_trace.npz`` (the keys of
-``runner.Trace``; no reference: the master's plan is not known here), ``hil.json`` (run.json's
+``loop.Trace``; no reference: the master's plan is not known here), ``hil.json`` (run.json's
 keys, the bus, the frames, the drives, their events and faults, the timing, ``checks``) and
 ``hil_drive_states.png``. Memory is bounded, for sessions of any length: the trace is a ring
 of the last ``trace_keep_s`` (60 s by default, about 25 MB), while the checks and figures cover
-the whole run exactly (``_Trace.folded``, the cups' maxima at every sample); the timing keeps
-exact counts and 1 us histograms (``_Series``); the log is streamed to disk.
+the whole run exactly (``Trace.folded``, the cups' maxima at every sample); the timing keeps
+exact counts and 1 us histograms (``loop.Series``); the log is streamed to disk.
 """
 from __future__ import annotations
 
@@ -41,9 +41,7 @@ import gc
 import http.client
 import logging
 import signal
-import socket
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -57,7 +55,9 @@ from waiter_env.checks import outcome_checks
 from waiter_env.control import CascadedPDGains, ControlError, default_gains
 from waiter_env.errors import WaiterError
 
-from ..bus import LOG_SUFFIXES, BusConfig, BusConfigError, Link
+from ..bridge import BridgeError, Cork, start_bridge
+from ..bus import BusConfig, BusConfigError, Link, can_log_path
+from ..loop import Pacer, Series, Trace
 from ..master import DriveSettings
 from ..replay import run_figures
 from ..runner import NODE_IDS
@@ -67,9 +67,6 @@ from .dictionary import SYNC_COB_ID
 from .station import DriveStation
 
 STEPS_PER_CUP_SAMPLE = 25  # the cups are sampled every 10 ms of plant time, as the runner does
-CHUNK_STEPS = 2_500        # the trace grows in chunks of 1 s of plant time (one chunk's fold: < 0.5 ms)
-TRACE_KEEP_S = 600.0       # hil_trace.npz keeps the last 10 minutes of a longer session
-HIST_MAX_US = 1_000_000    # timing histograms: 1 us bins up to 1 s
 LOG_BATCH = 8             # frames written to the CAN log at a time (about 40 us)
 LOG_IDLE_S = 1e-4          # ... while at least this much of the step is left
 LOG_BACKLOG = 512          # beyond this many frames not yet written, a batch every step whatever is left
@@ -158,137 +155,6 @@ def commission(station: DriveStation, scenario, gains: CascadedPDGains, cycle_s:
             raise DrivesServerError(f"drive {drive.id}: commissioned gains refused: {exc}") from None
 
 
-class _Series:
-    """A scalar series of any length in bounded memory, its statistics exact to 1 us: values are
-    buffered in a chunk, and each full chunk is folded into a histogram of 1 us bins (up to
-    HIST_MAX_US; beyond, only counted and the maximum kept)."""
-
-    def __init__(self, chunk: int = CHUNK_STEPS):
-        self._buf = np.empty(chunk)
-        self._i = 0
-        self._hist = np.zeros(HIST_MAX_US + 1, np.int64)
-        self.n = 0
-        self.max_abs = 0.0
-
-    def append(self, value: float) -> None:
-        if self._i == len(self._buf):
-            self._fold()
-        self._buf[self._i] = value
-        self._i += 1
-
-    def _fold(self) -> None:
-        a = np.abs(self._buf[:self._i]) * 1e6
-        if a.size:
-            self.max_abs = max(self.max_abs, float(a.max()))
-            # in place, touching only the chunk's bins (a bincount of the whole range would allocate
-            # and add 8 MB: a 10-20 ms stall of the loop)
-            np.add.at(self._hist, np.minimum(a, HIST_MAX_US).astype(np.int64), 1)
-            self.n += a.size
-        self._i = 0
-
-    def count_above(self, limit: float) -> int:
-        """How many values exceeded ``limit`` (same unit as appended) so far."""
-        self._fold()
-        return int(self._hist[int(np.floor(limit * 1e6)) + 1:].sum()) if limit * 1e6 < HIST_MAX_US else 0
-
-    def stats(self) -> dict:
-        """n, p50, p99 and max of |value| in us (percentiles to the 1 us bin)."""
-        self._fold()
-        if not self.n:
-            return {"n": 0}
-        cum = np.cumsum(self._hist)
-        pct = {q: float(np.searchsorted(cum, q / 100.0 * self.n)) for q in (50, 99)}
-        return {"n": int(self.n), "p50_us": pct[50], "p99_us": pct[99], "max_us": self.max_abs}
-
-
-class _Rows:
-    """Fixed-width float rows in chunks, of which the last ``keep`` are kept (a ring); ``on_drop``
-    sees each chunk that leaves it."""
-
-    def __init__(self, width: int, chunk: int, keep: int, on_drop=None):
-        self._chunks: deque = deque()
-        self._buf = np.empty((chunk, width))
-        self._i = 0
-        self.keep, self.on_drop, self.dropped = max(1, keep), on_drop, 0
-
-    def row(self) -> np.ndarray:
-        """The next row to fill in place."""
-        if self._i == len(self._buf):
-            self._chunks.append(self._buf)
-            self._buf, self._i = np.empty_like(self._buf), 0
-            if len(self._chunks) >= self.keep:
-                old = self._chunks.popleft()
-                self.dropped += len(old)
-                if self.on_drop is not None:
-                    self.on_drop(old)
-        r = self._buf[self._i]
-        self._i += 1
-        return r
-
-    def array(self) -> np.ndarray:
-        return np.concatenate(list(self._chunks) + [self._buf[:self._i]])
-
-
-class _Trace:
-    """The trace (the keys of ``runner.Trace``) in bounded memory: per step, per SYNC and per cup
-    sample, the last ``keep_s`` of plant time (a ring of 10 s chunks), while what the checks and
-    figures need about the whole run is kept exactly as chunks leave the ring: steps, saturated
-    steps, the largest torque ratio, each joint's extremes (``folded``), and the cups' largest
-    slip and sink (``max_slip_m``, ``max_sink_m``, updated at every sample)."""
-
-    def __init__(self, n_axes: int, tau_max_nm, keep_s: float, dt_s: float, n_cups: int):
-        self.n, self.n_cups = n_axes, n_cups
-        self.tau_max_nm = np.asarray(tau_max_nm, float)
-        keep = int(np.ceil(keep_s / (CHUNK_STEPS * dt_s))) + 1
-        self.steps = _Rows(1 + 3 * n_axes, CHUNK_STEPS, keep, self._fold_steps)
-        self.cycles = _Rows(1 + 2 * n_axes, CHUNK_STEPS // 5, keep)
-        self.cups = _Rows(1 + 2 * n_cups, CHUNK_STEPS // STEPS_PER_CUP_SAMPLE, keep)
-        self.folded = {"steps": 0, "saturated_steps": 0, "torque_ratio": np.zeros(n_axes),
-                       "q_min": np.full(n_axes, np.inf), "q_max": np.full(n_axes, -np.inf)}
-        self.max_slip_m = np.zeros(n_cups)
-        self.max_sink_m = np.zeros(n_cups)
-
-    def step(self, t_s: float, q, qd, tau) -> None:
-        row, n = self.steps.row(), self.n
-        row[0] = t_s
-        row[1:1 + n] = q
-        row[1 + n:1 + 2 * n] = qd
-        row[1 + 2 * n:] = tau
-
-    def cycle(self, t_s: float, statusword, position) -> None:
-        row, n = self.cycles.row(), self.n
-        row[0] = t_s
-        row[1:1 + n] = statusword
-        row[1 + n:] = position
-
-    def cup(self, t_s: float, slip, sink) -> None:
-        row, c = self.cups.row(), self.n_cups
-        row[0] = t_s
-        row[1:1 + c] = slip
-        row[1 + c:] = sink
-        np.maximum(self.max_slip_m, slip, out=self.max_slip_m)
-        np.maximum(self.max_sink_m, np.abs(sink), out=self.max_sink_m)
-
-    def _fold_steps(self, chunk: np.ndarray) -> None:
-        n, f = self.n, self.folded
-        q, tau = chunk[:, 1:1 + n], np.abs(chunk[:, 1 + 2 * n:])
-        f["steps"] += len(chunk)
-        f["saturated_steps"] += int(np.count_nonzero((tau >= self.tau_max_nm).any(axis=1)))
-        np.maximum(f["torque_ratio"], tau.max(axis=0) / self.tau_max_nm, out=f["torque_ratio"])
-        np.minimum(f["q_min"], q.min(axis=0), out=f["q_min"])
-        np.maximum(f["q_max"], q.max(axis=0), out=f["q_max"])
-
-    def arrays(self) -> dict:
-        steps, cycles, cups = self.steps.array(), self.cycles.array(), self.cups.array()
-        n, c = self.n, self.n_cups
-        return {"t_s": steps[:, 0].copy(), "q": steps[:, 1:1 + n].copy(), "qd": steps[:, 1 + n:1 + 2 * n].copy(),
-                "tau_nm": steps[:, 1 + 2 * n:].copy(), "q_ref": np.zeros((0, n)),
-                "cycle_t_s": cycles[:, 0].copy(), "statusword": cycles[:, 1:1 + n].astype(np.int64),
-                "position_actual": cycles[:, 1 + n:].copy(),
-                "cup_t_s": cups[:, 0].copy(), "cup_slip_m": cups[:, 1:1 + c].copy(),
-                "cup_sink_m": cups[:, 1 + c:].copy()}
-
-
 class _LogStream:
     """The CAN log written while the loop idles, into a temporary file renamed at the end."""
 
@@ -322,61 +188,6 @@ def _set_timer_slack_ns(ns: int) -> None:
         libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)  # PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         pass
-
-
-def start_bridge(host: str, port: int, channel: str):
-    """python-can-remote's server on a virtual ``channel`` in this process (its threads), or a
-    one-line DrivesServerError (port in use, ...)."""
-    try:
-        from can_remote import RemoteServer
-    except ImportError:
-        raise DrivesServerError("--bridge needs python-can-remote (pip install python-can-remote)") from None
-    import logging
-
-    logging.getLogger("can_remote").setLevel(logging.WARNING)
-    try:
-        server = RemoteServer(host, port, channel=channel, interface="virtual")
-    except OSError as exc:
-        raise DrivesServerError(f"--bridge {host}:{port}: cannot listen there: {exc.strerror or exc}") from None
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True,
-                              name="can-remote-bridge")
-    thread.start()
-    return server
-
-
-class _Cork:
-    """TCP_CORK on a python-can-remote bus's socket (through python-can's public ``fileno``): the
-    frames the drives send within one loop step (six TPDOs after a SYNC) leave in one TCP segment
-    instead of one each, which spares the loopback path and the bridge a wake-up per frame (the
-    drives' sends were a third of the station's time at a 2 ms cycle). No-op on other interfaces."""
-
-    def __init__(self, bus, interface: str):
-        self._sock, self.held = None, False
-        if interface == "remote":
-            try:
-                self._sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_STREAM)  # a dup: closed here
-                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
-            except (OSError, AttributeError, NotImplementedError):
-                self._sock = None
-
-    def hold(self) -> None:
-        if self._sock is not None and not self.held:
-            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
-            self.held = True
-
-    def flush(self) -> None:
-        if self.held:
-            self.held = False
-            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
-
-    def close(self) -> None:
-        if self._sock is not None:
-            try:
-                self.flush()
-            except OSError:
-                pass
-            self._sock.close()
-            self._sock = None
 
 
 @dataclass
@@ -475,7 +286,10 @@ class DriveServer:
         self.scenario, self.config = scenario, config
         self.bridge, self.plant, self._log = None, None, None
         if config.bridge is not None:
-            self.bridge = start_bridge(config.bridge[0], config.bridge[1], f"waiter-hil-drives-{id(self):x}")
+            try:
+                self.bridge = start_bridge(config.bridge[0], config.bridge[1], f"waiter-hil-drives-{id(self):x}")
+            except BridgeError as exc:
+                raise DrivesServerError(str(exc)) from None
             bus = BusConfig("remote", f"ws://{config.bridge[0]}:{self.bridge.server_port}/", cycle_s=config.cycle_s)
         else:
             if config.interface == "virtual":
@@ -505,21 +319,22 @@ class DriveServer:
         self.library_log = _LibraryLog()
         self._epoch_offset_s = time.time() - time.perf_counter()
         self.bus = self.link.buses["drives"]
-        self._cork = _Cork(self.bus, bus.interface)
+        self._cork = Cork(self.bus, bus.interface)
         self.plant = Plant(scenario, PlantConfig(), q0)
         self.dt_s = self.plant.dt_s
         model = scenario.robot_model(friction=False)
         self.q_min_rad, self.q_max_rad = model.q_min_rad, model.q_max_rad
         self.gains = default_gains(model, self.plant.q0, self.dt_s)
         commission(self.station, scenario, self.gains, config.cycle_s, config.settings)
-        self.trace = _Trace(len(NODE_IDS), self.plant.tau_max_nm, config.trace_keep_s, self.dt_s, self.plant.cups.count)
-        self.lateness = _Series()
-        self.jitter = _Series()
+        self.trace = Trace(len(NODE_IDS), self.plant.cups.count, dt_s=self.dt_s, keep_s=config.trace_keep_s,
+                           tau_max_nm=self.plant.tau_max_nm)
+        self.lateness = Series()
+        self.jitter = Series()
         self.max_lateness_s = 0.0
         self.missed_deadlines = 0
         self.stalls = StationStalls(on_stall=on_stall)
         self.sync_count, self.sync_late, self.sync_early = 0, 0, 0
-        self.sync_interval_jitter = _Series(1000)
+        self.sync_interval_jitter = Series(1000)
         self.sync_gaps: list[tuple[float, float]] = []  # (wall clock s, s) of SYNC intervals beyond the window
         self._last_sync_step, self._last_sync_wall_s = 0, 0.0
         self._expected_steps = self.expected_sync_steps()
@@ -640,7 +455,6 @@ class DriveServer:
         self._log = _LogStream(log_path)
         n_steps = None if self.config.seconds is None else int(round(self.config.seconds / self.dt_s))
         plant, station, trace, link, dt = self.plant, self.station, self.trace, self.link, self.dt_s
-        lateness, jitter = self.lateness, self.jitter
         faults = sorted(self.config.drive_faults, key=lambda f: f[1])
         _set_timer_slack_ns(1000)
         switch = sys.getswitchinterval()
@@ -658,25 +472,20 @@ class DriveServer:
         # the wall clock at plant time 0 (steps are due at it + their plant time)
         self.t0_epoch_s = t0 + self._epoch_offset_s - plant.steps * dt
         self.boot()
-        k, prev_start = 0, t0
+        # step k's time on the bus's clock is t0 + k dt; it runs (is due) DELIVERY_SLACK_S later
+        pace = Pacer(dt, t0 + DELIVERY_SLACK_S, lateness=self.lateness, jitter=self.jitter)
+        k = 0
         try:
             while self._stop is None and (n_steps is None or k < n_steps):
-                deadline = t0 + k * dt  # the step's time on the bus's clock; it runs DELIVERY_SLACK_S later
+                due = pace.due_s(k)
                 self._flush_sends()
-                self._wait_until(deadline + DELIVERY_SLACK_S, deadline)
+                self._wait_until(due, due - DELIVERY_SLACK_S)
                 self._cork.hold()
                 while self._receive(0.0):  # whatever came in meanwhile (also when behind) ...
                     pass
-                self._release(deadline)  # ... reaches the drives if it came before this step's time
-                start = time.perf_counter()
-                late = start - deadline - DELIVERY_SLACK_S
-                lateness.append(late)
-                if late > self.max_lateness_s:
-                    self.max_lateness_s = late
+                self._release(due - DELIVERY_SLACK_S)  # ... reaches the drives if it came before this step's time
+                late = pace.start(k)
                 self.stalls.step(late, plant.steps * dt, dt)
-                if k:
-                    jitter.append(start - prev_start - dt)
-                prev_start = start
                 if faults and plant.steps * dt >= faults[0][1] - 1e-9:
                     station.by_id[faults.pop(0)[0]].inject_fault()
                 tau = station.step(plant._q, plant._qd)
@@ -691,10 +500,10 @@ class DriveServer:
                     if plant.steps % 250 == 1:  # every 0.1 s: the master may have written another cycle
                         self._expected_steps = self.expected_sync_steps()
                         self.stalls.window_s = self.sync_loss_window_s()
+                pace.done(k)
                 k += 1
-                if time.perf_counter() > t0 + k * dt + DELIVERY_SLACK_S:
-                    self.missed_deadlines += 1
         finally:
+            self.max_lateness_s, self.missed_deadlines = pace.max_late_s, pace.overruns
             self._flush_sends()
             self.wall_s = time.perf_counter() - t0
             self.stalls.finish()
@@ -726,9 +535,9 @@ class DriveServer:
 
     def timing(self) -> dict:
         """Lateness, cycle-to-cycle jitter, missed deadlines and SYNC arrivals, us (exact counts;
-        percentiles to 1 us, ``_Series``)."""
+        percentiles to 1 us, ``loop.Series``)."""
         late = self.lateness
-        out = {"steps": int(late.n + late._i), "period_us": self.dt_s * 1e6,
+        out = {"steps": len(late), "period_us": self.dt_s * 1e6,
                "missed_deadlines": int(self.missed_deadlines), "lateness": late.stats(),
                "cycle_to_cycle_jitter": self.jitter.stats(), "late_steps": late.count_above(self.dt_s),
                "max_behind_steps": int(np.floor(self.max_lateness_s / self.dt_s)),
@@ -826,13 +635,6 @@ class DriveServer:
             self.bridge = None
 
 
-def log_path(can_log: str | None, out_dir: Path) -> Path:
-    path = Path(can_log) if can_log else Path(out_dir) / "hil.log"
-    if path.suffix not in LOG_SUFFIXES:
-        raise BusConfigError(f"CAN log {path}: unsupported suffix {path.suffix!r} (use {', '.join(LOG_SUFFIXES)})")
-    return path
-
-
 def serve_drives(scenario, config: ServeConfig, out_dir, can_log: str | None = None, q0=None,
                  extra: dict | None = None, ready=None, plots: bool = True, on_stall=None) -> dict:
     """Build the station, serve it (``DriveServer.run``), write the outputs; return hil.json's content.
@@ -841,7 +643,7 @@ def serve_drives(scenario, config: ServeConfig, out_dir, can_log: str | None = N
     where to connect); ``on_stall`` as ``DriveServer``'s (the CLI warns on stderr)."""
     out_dir = Path(out_dir)
     check_output_folder(out_dir)
-    path = log_path(can_log, out_dir)
+    path = can_log_path(can_log, out_dir)
     server = DriveServer(scenario, config, q0, on_stall)
     try:
         if ready is not None:
