@@ -156,8 +156,8 @@ PLOT_CAPTIONS = {  # file stem: caption, in report order within a folder; {kind}
                               "nominal feed-forward and PD alone (log scale)",
     "hil_tracking": "tracking error per joint through the CAN bus and the CiA 402 drives, against the same "
                     "plan executed directly in the plant (dashed)",
-    "hil_drive_states": "CiA 402 state of each drive over time, decoded from the statusword of every 2 ms bus "
-                        "cycle, with the drives' state changes and faults",
+    "hil_drive_states": "CiA 402 state of each drive over time, decoded from the statusword of every bus cycle, "
+                        "with the drives' state changes and faults",
 }
 RUN_KINDS = {"identified": "identified feed-forward", "nominal": "nominal feed-forward", "none": "PD alone"}
 
