@@ -197,11 +197,12 @@ class HilRig:
 
     def inner_steps(self, n: int) -> None:
         plant, station, tr, dt = self.plant, self.station, self.trace, self.dt_s
+        q, qd = plant.q, plant.qd  # copies: read once a step, for the drives and the trace
         for _ in range(n):
-            tau = station.step(plant._q, plant._qd)
-            plant.step(tau)
+            plant.step(station.step(q, qd))
             self.link.tick()
-            tr.step(plant.steps * dt, plant._q, plant._qd, plant.tau_applied_nm)
+            q, qd = plant.q, plant.qd
+            tr.step(plant.steps * dt, q, qd, plant.tau_applied_nm)
 
     def _inject_due(self) -> None:
         now = self.plant_time_s()

@@ -384,7 +384,7 @@ class DriveServer:
                 self.sync_gaps.append((self._last_sync_wall_s + self._epoch_offset_s, gap))
         self.sync_count += 1
         self._last_sync_step, self._last_sync_wall_s = steps, arrival
-        self.trace.cycle(steps * self.dt_s, [d.sm.statusword for d in self.station.drives], plant._q)
+        self.trace.cycle(steps * self.dt_s, [d.sm.statusword for d in self.station.drives], plant.q)
 
     def _arrive(self, msg: can.Message) -> None:
         """A frame from the bus: queued with its arrival time until the plant step at that time,
@@ -475,6 +475,7 @@ class DriveServer:
         # step k's time on the bus's clock is t0 + k dt; it runs (is due) DELIVERY_SLACK_S later
         pace = Pacer(dt, t0 + DELIVERY_SLACK_S, lateness=self.lateness, jitter=self.jitter)
         k = 0
+        q, qd = plant.q, plant.qd  # copies: read once a step, for the drives and the trace
         try:
             while self._stop is None and (n_steps is None or k < n_steps):
                 due = pace.due_s(k)
@@ -488,9 +489,9 @@ class DriveServer:
                 self.stalls.step(late, plant.steps * dt, dt)
                 if faults and plant.steps * dt >= faults[0][1] - 1e-9:
                     station.by_id[faults.pop(0)[0]].inject_fault()
-                tau = station.step(plant._q, plant._qd)
-                plant.step(tau)
-                trace.step(plant.steps * dt, plant._q, plant._qd, plant.tau_applied_nm)
+                plant.step(station.step(q, qd))
+                q, qd = plant.q, plant.qd
+                trace.step(plant.steps * dt, q, qd, plant.tau_applied_nm)
                 try:
                     link.tick()  # heartbeats
                 except (BusConfigError, OSError) as exc:
