@@ -10,16 +10,18 @@ more than half a unit of the text's last quoted digit (487.5 % against "471 %"; 
 Three tiers of measurements:
 - ``--quick`` (some 40 s): the bus loads (``waiter hil busload``) and the plan ratios, t_e and tilts
   at the four jerk weights of the k table (``waiter plan --k-jerk K``, nominal model);
-- default, besides: the demo (``waiter demo``: identification, tracking errors, the HIL replay, slip),
-  ``waiter hil replay PLAN`` as it comes, the robust plan and the env's observation bounds;
-- ``--full``, besides: ``benchmarks/mpc.py`` and the 40-world benches the tables quote (many
-  minutes). ``--bench LABEL=DIR`` reads a bench's ``bench.csv`` from DIR instead of running it.
+- default (some 3 min), besides: the demo (``waiter demo``: identification, tracking errors, the HIL
+  replay, slip), ``waiter hil replay PLAN`` as it comes on a nominal and an identified plan, the
+  robust plan, ``benchmarks/mpc.py`` and the env's observation bounds;
+- ``--full``, besides: the 40-world benches the tables quote (some 20 min). ``--bench LABEL=DIR``
+  reads a bench's ``bench.csv`` from DIR instead of running it; ``--only`` runs some measurements.
+The planner-against-RL table is not checked: the README says it was measured on earlier code.
 
 Prints one line per figure (file:line, what, quoted, measured, status), then one JSON object as
 its last line. Exits 1 when a figure is stale or could not be measured (each named on stderr),
 2 on bad input (a missing file, an anchor that no longer finds its figure: one line).
 
-    python benchmarks/readme_figures.py [--quick | --full] [--bench LABEL=DIR ...] [--keep DIR]
+    python benchmarks/readme_figures.py [--quick | --full] [--only SOURCES] [--bench LABEL=DIR ...] [--keep DIR]
 """
 from __future__ import annotations
 
@@ -219,8 +221,9 @@ def mpc_benchmark(ctx: Context) -> dict:
     return last_json(proc.stdout, "benchmarks/mpc.py")["worlds"]
 
 
-def bench(label: str, args: tuple[str, ...]) -> Source:
-    """A ``waiter bench`` run's rows by method, from ``--bench LABEL=DIR`` or run here (--full)."""
+def bench(label: str, args: tuple[str, ...], rows_from: str | None = None) -> Source:
+    """A ``waiter bench`` run's rows by method, from ``--bench LABEL=DIR`` or run here (--full);
+    ``rows_from``: another bench's rows beside them (the oracle a method-only run is compared with)."""
     def run(ctx: Context) -> dict:
         d = ctx.benches.get(label)
         if d is None:
@@ -231,7 +234,8 @@ def bench(label: str, args: tuple[str, ...]) -> Source:
                 rows = list(csv.DictReader(f))
         except OSError as e:
             raise MeasureError(f"bench {label}: {e}") from None
-        return {r["method"]: {k: _float(v) for k, v in r.items()} for r in rows if r.get("family") == "all"}
+        own = {r["method"]: {k: _float(v) for k, v in r.items()} for r in rows if r.get("family") == "all"}
+        return {**(ctx.get(rows_from) if rows_from else {}), **own}
     return Source("full", run, f"waiter bench {' '.join(args)}")
 
 
@@ -243,6 +247,7 @@ def _float(v: str) -> float | str:
 
 
 UNCERTAIN = ("--families", "uncertain", "--episodes", "40")
+PLANNING = "planner,planner-robust,oracle"
 SOURCES: dict[str, Source] = {
     "busload_0.4": busload("0.4"),
     "busload_2": busload("2"),
@@ -256,13 +261,11 @@ SOURCES: dict[str, Source] = {
     "hil_plan": Source("default", hil_as_it_comes, "waiter hil replay PLAN"),
     "hil_demo_plan": Source("default", hil_demo_plan, "waiter hil replay PLAN (the demo's plan)"),
     "env": Source("default", env_bounds, "gym.make('waiter_env/Waiter-v0')"),
-    "mpc": Source("full", mpc_benchmark, "python benchmarks/mpc.py"),
-    "uncertain_0": bench("uncertain_0", (*UNCERTAIN, "--seed", "0",
-                                         "--methods", "planner,planner-robust,oracle,toppra")),
-    "uncertain_mpc_0": bench("uncertain_mpc_0", (*UNCERTAIN, "--seed", "0", "--methods",
-                                                 "planner,planner-robust,oracle,mpc,toppra")),
-    "uncertain_mpc_2": bench("uncertain_mpc_2", (*UNCERTAIN, "--seed", "2", "--methods",
-                                                 "planner,planner-robust,oracle,mpc,toppra")),
+    "mpc": Source("default", mpc_benchmark, "python benchmarks/mpc.py"),
+    "uncertain_0": bench("uncertain_0", (*UNCERTAIN, "--seed", "0", "--methods", f"{PLANNING},toppra")),
+    "uncertain_2": bench("uncertain_2", (*UNCERTAIN, "--seed", "2", "--methods", PLANNING)),
+    "uncertain_mpc_0": bench("uncertain_mpc_0", (*UNCERTAIN, "--seed", "0", "--methods", "mpc"), "uncertain_0"),
+    "uncertain_mpc_2": bench("uncertain_mpc_2", (*UNCERTAIN, "--seed", "2", "--methods", "mpc"), "uncertain_2"),
 }
 
 
@@ -459,7 +462,7 @@ def _quotes() -> list[Quote]:
     for seed in ("2", "0"):
         for method in ("planner", "planner-robust", "mpc", "oracle"):
             row = rf"^\| {seed} \| (\*\*)?`{re.escape(method)}`"
-            src = f"uncertain_mpc_{seed}"
+            src = f"uncertain_mpc_{seed}" if method == "mpc" else f"uncertain_{seed}"
             q += [Quote(f"uncertain seed {seed} with mpc, {method}: success (%)", R, src,
                         col(method, "success_rate", 100), row=row, column="success"),
                   Quote(f"uncertain seed {seed} with mpc, {method}: mean t_e", R, src, col(method, "t_e_mean_s"),
@@ -552,10 +555,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     tier = parser.add_mutually_exclusive_group()
     tier.add_argument("--quick", action="store_true", help="only the bus loads and the plans of the k table")
-    tier.add_argument("--full", action="store_true", help="also benchmarks/mpc.py and the 40-world benches")
+    tier.add_argument("--full", action="store_true", help="also the 40-world benches")
     parser.add_argument("--bench", action="append", default=[], metavar="LABEL=DIR",
                         help="read a bench's bench.csv from DIR instead of running it (labels: uncertain_0, "
-                             "uncertain_mpc_0, uncertain_mpc_2)")
+                             "uncertain_2, uncertain_mpc_0, uncertain_mpc_2)")
+    parser.add_argument("--only", default=None, metavar="SOURCES",
+                        help="comma-separated measurements to run, whatever the tier (e.g. mpc,busload_0.4)")
     parser.add_argument("--root", type=Path, default=ROOT, help="where README.md and docs/ are (default: the repo)")
     parser.add_argument("--keep", type=Path, default=None, help="keep the measurements' outputs in this folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -572,6 +577,10 @@ def run(args) -> int:
 
     level = TIERS.index("quick" if args.quick else "full" if args.full else "default")
     benches = parse_benches(args.bench)
+    only = None if args.only is None else [name.strip() for name in args.only.split(",") if name.strip()]
+    unknown = [name for name in only or () if name not in SOURCES]
+    if unknown or only == []:
+        raise FigureError(f"--only {args.only!r}: expected names among {', '.join(SOURCES)}")
     texts: dict[str, str] = {}
     for name in sorted({q.file for q in QUOTES}):
         try:
@@ -579,8 +588,11 @@ def run(args) -> int:
         except OSError as e:
             raise FigureError(f"{args.root / name}: {e.strerror or e}") from None
     located = [locate(q, texts[q.file]) for q in QUOTES]  # every anchor checked before anything runs
-    chosen = [loc for loc in located
-              if TIERS.index(SOURCES[loc.quote.source].tier) <= level or loc.quote.source in benches]
+    if only is not None:
+        chosen = [loc for loc in located if loc.quote.source in only]
+    else:
+        chosen = [loc for loc in located
+                  if TIERS.index(SOURCES[loc.quote.source].tier) <= level or loc.quote.source in benches]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="readme_figures_") as tmp:
         scratch = args.keep or Path(tmp)
