@@ -1,5 +1,5 @@
 """Soak of ``waiter hil drives``: minutes of CSP at a 2 ms cycle from an external canopen master
-process (``tests/cia402_master.py``: BaseNode402, the EDS, no project code) over a
+process (``tests/hil/drive/cia402_master.py``: BaseNode402, the EDS, no project code) over a
 python-can-remote bridge, the drives' default watchdog (3 cycles).
 
 Prints, and as one JSON object on its last line:
@@ -38,7 +38,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 from hil.bridge import CAN_REALTIME, BridgeError, RemoteBridge, priority  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MASTER = ROOT / "tests" / "cia402_master.py"
+MASTER = ROOT / "tests" / "hil" / "drive" / "cia402_master.py"
 WAITER = [sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())"]
 RSS_TARGET_MB = 5.0
 RSS_FROM_S = 90.0

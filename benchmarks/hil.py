@@ -97,18 +97,19 @@ def main() -> None:
 
 def drives_paced(seconds: float = 10.0, cycle_ms: float = 2.0) -> dict:
     """``waiter hil drives`` with an external master (issue 18), each a process, CAN through
-    python-can-remote's bridge on loopback: the independent canopen master of
-    tests/test_hil_drives_process.py (BaseNode402, standard objects) moves joint 1 and holds,
-    about ``seconds`` s of SYNC at ``cycle_ms``. Returns the drives' own timing from hil.json:
-    missed 400 us deadlines, cycle-to-cycle jitter of the loop (p50, p99), the share of bus
-    cycles whose SYNC came later than the interpolation period, and the master's follow error."""
+    python-can-remote's bridge on loopback: the independent canopen master
+    tests/hil/drive/cia402_master.py (BaseNode402, standard objects; ``csp --stop-sync``) moves
+    joint 1 out and back in 2 s and holds, about ``seconds`` s of SYNC at ``cycle_ms``. Returns
+    the drives' own timing from hil.json: missed 400 us deadlines, cycle-to-cycle jitter of the
+    loop (p50, p99), the share of bus cycles whose SYNC came later than the interpolation
+    period, and the master's follow error."""
     import subprocess
     import tempfile
 
     root = Path(__file__).resolve().parents[1]
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
-        # the priorities of tests/test_hil_drives_process.py: drives first, then master and bridge
+        # the priorities of tests/hil/drive/test_hil_drives_process.py: drives first, then master and bridge
         root_user = hasattr(os, "geteuid") and os.geteuid() == 0
         others = (lambda: os.nice(-5)) if root_user else (lambda: os.nice(5))
         priority = ["--nice", "-10"] if root_user else []
@@ -120,8 +121,9 @@ def drives_paced(seconds: float = 10.0, cycle_ms: float = 2.0) -> dict:
                                        "--seconds",
                                        str(seconds + 8.0), "--out", f"{tmp}/drives", "--no-plots"],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root)
-            master = subprocess.run([sys.executable, str(root / "tests" / "test_hil_drives_process.py"), "master",
-                                     "remote", url, str(cycle_ms), f"{tmp}/master.json", str(seconds - 2.0)],
+            master = subprocess.run([sys.executable, str(root / "tests" / "hil" / "drive" / "cia402_master.py"), url,
+                                     "csp", f"{tmp}/master.json", "--cycle-ms", str(cycle_ms), "--move-s", "2",
+                                     "--hold-s", str(seconds - 2.0), "--stop-sync"],
                                     capture_output=True, text=True, cwd=root, timeout=seconds + 60,
                                     preexec_fn=others)
             load_end = os.getloadavg()
@@ -144,7 +146,8 @@ def drives_paced(seconds: float = 10.0, cycle_ms: float = 2.0) -> dict:
                                                          for k in ("p50_us", "p99_us")},
                              "load_avg_1min": {"start": round(load_start[0], 2), "end": round(load_end[0], 2)},
                              "master_ok": report.get("ok"), "master_rc": master.returncode,
-                             "max_follow_error_rad": max(report.get("max_error_rad", [float("nan")]))}}
+                             "max_follow_error_rad": max(report.get("max_error_rad", {}).values(),
+                                                         default=float("nan"))}}
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from canopen import SdoAbortedError
 
 from hil.master import DriveSettings
 from hil.safety import SafetyError, check_setpoints
-from test_hil_helpers import make_rig
+from rigs import make_rig
 from waiter_env.plant.simulation import default_start
 
 

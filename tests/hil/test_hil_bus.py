@@ -106,7 +106,7 @@ def test_random_frames_never_crash_a_drive(scenario, station, frames):
 
 @pytest.fixture(scope="module")
 def station(scenario):
-    from test_hil_helpers import make_rig
+    from rigs import make_rig
     from waiter_env.plant.simulation import default_start
     rig = make_rig(scenario, default_start(scenario))
     rig.power_up()

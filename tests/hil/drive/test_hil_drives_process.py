@@ -2,22 +2,20 @@
 of someone else's in another, CAN between them over python-can-remote's websocket bridge (our
 machines have no AF_CAN) or, where the kernel has it, over vcan0.
 
-The master (``master_main`` below, run as ``python THIS_FILE master ...``) is independent of the
+The master (``cia402_master.py csp --stop-sync``, a process of its own) is independent of the
 project: canopen's ``BaseNode402`` and CiA 301/402 standard objects only, the drive's EDS as a
 vendor's device description, never ``hil.master``. It configures the PDOs by SDO, sets CSP,
 enables, moves joint 1 by 0.1 rad and back under its own SYNC, checks that every joint followed
-within 5 mrad, then stops SYNC: every drive must leave OPERATION ENABLED and send an EMCY.
+within 5 mrad, then stops SYNC: every drive must leave OPERATION ENABLED with EMCY 0x8250.
 """
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -26,8 +24,8 @@ import pytest
 
 from hil.bridge import RemoteBridge, free_port
 
-ROOT = Path(__file__).resolve().parents[1]
-EDS = ROOT / "hil" / "drive402.eds"
+ROOT = Path(__file__).resolve().parents[3]
+MASTER = Path(__file__).resolve().parent / "cia402_master.py"
 WAITER = [sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())"]
 NODES = (1, 2, 3, 4, 5, 6)
 FOLLOW_LIMIT_RAD = 5e-3
@@ -43,145 +41,6 @@ TEST_CYCLE_MS = 20.0
 CAN_RAISE = hasattr(os, "geteuid") and os.geteuid() == 0
 NICE_OTHERS = -5 if CAN_RAISE else 5
 DRIVES_PRIORITY = ["--nice", "-10"] if CAN_RAISE else []
-
-
-# --- the independent master -------------------------------------------------------------------
-def master_main(argv) -> int:
-    """python THIS_FILE master INTERFACE CHANNEL CYCLE_MS OUT_JSON [HOLD_S]"""
-    import canopen
-    from canopen.profiles.p402 import BaseNode402
-
-    interface, channel, cycle_ms, out_json = argv[0], argv[1], float(argv[2]), Path(argv[3])
-    hold_s = float(argv[4]) if len(argv) > 4 else 0.3  # at rest after the move, before SYNC stops
-    cycle_s = cycle_ms * 1e-3
-    sys.setswitchinterval(5e-4)  # the cyclic thread must not wait 5 ms for the GIL
-    os.nice(NICE_OTHERS)  # the drives' 400 us loop comes first on a busy machine
-    report = {"ok": False}
-    net = canopen.Network()
-    net.connect(interface=interface, channel=channel)
-    try:
-        nodes = [BaseNode402(n, str(EDS)) for n in NODES]
-        emcy = {n: [] for n in NODES}
-        for node in nodes:
-            net.add_node(node)
-            node.sdo.RESPONSE_TIMEOUT = 2.0  # the drives process may be behind for a moment on a busy machine
-            node.emcy.add_callback(lambda e, n=node.id: emcy[n].append(f"0x{e.code:04X}"))
-        deadline = time.monotonic() + 30.0
-        for node in nodes:  # the drives process may still be starting
-            while True:
-                try:
-                    node.sdo[0x1000].raw  # noqa: B018 - an SDO upload: is the drive there?
-                    break
-                except canopen.SdoCommunicationError:
-                    if time.monotonic() > deadline:
-                        raise
-        net.nmt.state = "PRE-OPERATIONAL"
-        for node in nodes:
-            node.sdo[0x1006].raw = int(round(cycle_s * 1e6))         # communication cycle period, us
-            node.sdo[0x60C2][1].raw = int(round(cycle_ms * 10))      # interpolation period, 100 us units
-            node.sdo[0x60C2][2].raw = -4
-            node.tpdo.read()
-            node.rpdo.read()
-            for pdo in list(node.rpdo.values()) + list(node.tpdo.values()):
-                pdo.clear()
-                pdo.enabled = False
-            # RPDO2: target position and velocity offset (the drive's interpolation slopes), on SYNC
-            for pdo, indices, trans_type in ((node.rpdo[1], (0x6040,), 255), (node.rpdo[2], (0x607A, 0x60B1), 1),
-                                             (node.tpdo[1], (0x6041,), 255), (node.tpdo[2], (0x6064,), 1)):
-                for index in indices:
-                    pdo.add_variable(index)
-                pdo.trans_type = trans_type
-                pdo.enabled = True
-            node.rpdo.save()
-            node.tpdo.save()
-            node.setup_402_state_machine(read_pdos=False)
-            node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
-            assert node.sdo[0x6061].raw == 8, f"node {node.id}: mode display {node.sdo[0x6061].raw}"
-        q0 = [node.sdo[0x6064].raw for node in nodes]  # increments of 1 urad (the EDS's unit)
-        target = list(q0)
-        velocity = [0] * len(nodes)  # 1e-6 rad/s
-        # sent[k]: the setpoints sent right after SYNC k; latched at SYNC k + 1, they are the demand
-        # at SYNC k + 2 (CiA 402's cycle). The drives answer every SYNC with TPDO2 (0x6064 at that
-        # SYNC), in order, from the NMT start on: answer i of a drive is SYNC base + i, whenever
-        # it arrives (a drives process that fell behind answers late, not wrong).
-        sent: dict[int, list] = {}
-        lock = threading.Lock()
-        state = {"run": True, "cycles": 0, "late": 0, "base": None, "track": (math.inf, -math.inf)}
-        answers = {n: [] for n in NODES}
-        for node in nodes:
-            node.tpdo[2].add_callback(lambda pdo, n=node.id: answers[n].append(pdo[0x6064].raw))
-
-        def cyclic():
-            t_next = time.perf_counter()
-            while state["run"]:
-                with lock:
-                    k = state["cycles"]
-                    net.sync.transmit()
-                    for node, pos, vel in zip(nodes, target, velocity):
-                        node.rpdo[2][0x607A].raw = int(pos)
-                        node.rpdo[2][0x60B1].raw = int(vel)
-                        node.rpdo[2].transmit()
-                    sent[k] = list(target)
-                    state["cycles"] = k + 1
-                t_next += cycle_s
-                pause = t_next - time.perf_counter()
-                if pause > 0:
-                    time.sleep(pause)
-                elif pause < -cycle_s / 4:  # late: skip the slot rather than send SYNCs too close together
-                    state["late"] += 1
-                    t_next = time.perf_counter()
-
-        thread = threading.Thread(target=cyclic, daemon=True)
-        thread.start()
-        time.sleep(0.1)
-        with lock:  # the first SYNC after the NMT start is the first one the drives answer
-            net.nmt.state = "OPERATIONAL"
-            state["base"] = state["cycles"]
-        time.sleep(0.05)
-        for node in nodes:
-            node.state = "OPERATION ENABLED"
-        time.sleep(0.1)
-        move_s = 1.0
-        t0 = time.perf_counter()
-        k_from = state["cycles"] + 3
-        while (t := time.perf_counter() - t0) < 2 * move_s + hold_s:  # 0.1 rad out, back, hold
-            s = min(t, 2 * move_s) / move_s
-            target[0] = q0[0] + 0.1e6 * 0.5 * (1.0 - math.cos(math.pi * s))
-            velocity[0] = 0.1e6 * 0.5 * math.pi / move_s * math.sin(math.pi * s) if t < 2 * move_s else 0.0
-            time.sleep(cycle_s / 2)
-        k_to = state["cycles"] - 1
-        # every SYNC up to k_to answered (the drives may be behind), still enabled then
-        deadline = time.monotonic() + 15.0
-        while time.monotonic() < deadline and any(len(answers[n]) < k_to - state["base"] + 1 for n in NODES):
-            time.sleep(0.01)
-        enabled = [node.state for node in nodes]
-        state["run"] = False  # SYNC and the setpoints stop
-        thread.join()
-        err = [0.0] * len(nodes)
-        answered = []
-        for j, n in enumerate(NODES):
-            got = answers[n]
-            answered.append(len(got))
-            for k in range(k_from, min(k_to, state["base"] + len(got) - 1) + 1):
-                demand = [sent[i][j] for i in (k - 3, k - 2, k - 1)]  # due at SYNC k, one cycle of jitter
-                actual = got[k - state["base"]]
-                err[j] = max(err[j], max(min(demand) - actual, actual - max(demand), 0.0) * 1e-6)
-        t_stop = time.monotonic()
-        while time.monotonic() - t_stop < 15.0:  # the drives see SYNC stop once they caught up
-            if all(node.state != "OPERATION ENABLED" for node in nodes) and all(emcy.values()):
-                break
-            time.sleep(0.01)
-        report = {"max_error_rad": err, "states_enabled": enabled, "states_after_stop": [n.state for n in nodes],
-                  "emcy": emcy, "cycles": state["cycles"], "late_cycles": state["late"], "answered": answered,
-                  "judged_syncs": [k_from, k_to]}
-        report["ok"] = (all(e <= FOLLOW_LIMIT_RAD for e in err) and all(s == "OPERATION ENABLED" for s in enabled)
-                        and all(a >= k_to - state["base"] + 1 for a in answered)
-                        and all(s != "OPERATION ENABLED" for s in report["states_after_stop"])
-                        and all(emcy.values()))
-    finally:
-        out_json.write_text(json.dumps(report))
-        net.disconnect()
-    return 0 if report["ok"] else 1
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -206,8 +65,12 @@ def drives(args, **kwargs) -> subprocess.Popen:
 
 
 def run_master(interface: str, channel: str, out: Path, cycle_ms: float = TEST_CYCLE_MS, timeout_s: float = 45.0):
-    return subprocess.run([sys.executable, __file__, "master", interface, channel, str(cycle_ms), str(out)],
-                          capture_output=True, text=True, timeout=timeout_s, cwd=ROOT)
+    """The independent master: joint 1 0.1 rad out and back in 2 s, held 0.3 s, then SYNC stopped."""
+    return subprocess.run([sys.executable, str(MASTER), channel, "csp", str(out), "--interface", interface,
+                           "--cycle-ms", str(cycle_ms), "--move-s", "2", "--hold-s", "0.3",
+                           "--follow-rad", str(FOLLOW_LIMIT_RAD), "--stop-sync"],
+                          capture_output=True, text=True, timeout=timeout_s, cwd=ROOT,
+                          preexec_fn=lambda: os.nice(NICE_OTHERS))
 
 
 def check_cross_process(tmp_path, interface: str, channel: str, drives_args) -> None:
@@ -222,7 +85,7 @@ def check_cross_process(tmp_path, interface: str, channel: str, drives_args) -> 
             proc.communicate()
     report = json.loads((tmp_path / "master.json").read_text())
     assert master.returncode == 0 and report["ok"], (report, master.stderr[-2000:], stderr[-2000:])
-    assert max(report["max_error_rad"]) <= FOLLOW_LIMIT_RAD
+    assert max(report["max_error_rad"].values()) <= FOLLOW_LIMIT_RAD
     assert "Traceback" not in stderr
     summary = json.loads((out / "hil.json").read_text())
     # losing SYNC is a communication fault of every drive: EMCY 0x8250, and the run is judged failed
@@ -442,7 +305,7 @@ def test_readme_example_runs_as_printed(tmp_path):
 
 # --- our own master alone (waiter hil replay --no-emulators) against the drives process -------
 @pytest.fixture(scope="module")
-def gentle_plan(tmp_path_factory):
+def gentle_plan_file(tmp_path_factory):
     """A slow rest-to-rest plan along the path (2 s), with its scenario: the cups stay put."""
     from waiter_env.scenario import load_scenario
     from waiter_env.trajectory import rest_to_rest_along_path
@@ -479,11 +342,11 @@ def _finish(proc, timeout_s=40):
             proc.communicate()
 
 
-def test_replay_no_emulators_gentle_plan(tmp_path, gentle_plan, bridge):
+def test_replay_no_emulators_gentle_plan(tmp_path, gentle_plan_file, bridge):
     """Our master alone streams the plan to the drives process: both exit 0, the drives judge the cups."""
-    proc = drives_at(tmp_path, bridge, gentle_plan, 16)
+    proc = drives_at(tmp_path, bridge, gentle_plan_file, 16)
     try:
-        master = replay_no_emulators(gentle_plan, bridge, tmp_path / "master")
+        master = replay_no_emulators(gentle_plan_file, bridge, tmp_path / "master")
     finally:
         stdout, stderr = _finish(proc)
     assert master.returncode == 0, (master.stdout[-1500:], master.stderr[-1500:])
@@ -499,17 +362,17 @@ def test_replay_no_emulators_gentle_plan(tmp_path, gentle_plan, bridge):
     from waiter_env.trajectory import Trajectory
 
     q_end = np.load(tmp_path / "drives" / "hil_trace.npz")["q"][-1]
-    assert np.abs(q_end - Trajectory.load(gentle_plan).q[-1]).max() < 2e-3
+    assert np.abs(q_end - Trajectory.load(gentle_plan_file).q[-1]).max() < 2e-3
     log = (tmp_path / "master" / "hil.log").read_text().splitlines()
     assert any(" 080#" in line for line in log) and any(" 281#" in line for line in log)
 
 
-def test_replay_no_emulators_drive_fault(tmp_path, gentle_plan, bridge):
+def test_replay_no_emulators_drive_fault(tmp_path, gentle_plan_file, bridge):
     """Drive 3 loses its setpoints (RPDO2 dropped by the master's fault injector): it reacts (EMCY
     0x8250, quick stop), the master quick-stops every axis; exit 1 on both sides."""
-    proc = drives_at(tmp_path, bridge, gentle_plan, 16)
+    proc = drives_at(tmp_path, bridge, gentle_plan_file, 16)
     try:
-        master = replay_no_emulators(gentle_plan, bridge, tmp_path / "master", "--fault", "drop:0x303:0.5-0.9")
+        master = replay_no_emulators(gentle_plan_file, bridge, tmp_path / "master", "--fault", "drop:0x303:0.5-0.9")
     finally:
         stdout, stderr = _finish(proc)
     assert master.returncode == 1 and proc.returncode == 1, (master.stderr[-1500:], stderr[-1500:])
@@ -525,20 +388,17 @@ def test_replay_no_emulators_drive_fault(tmp_path, gentle_plan, bridge):
     assert stopped == set(NODES), d["drive_events"]
 
 
-def test_replay_no_emulators_bad_bus_one_line(tmp_path, gentle_plan):
+def test_replay_no_emulators_bad_bus_one_line(tmp_path, gentle_plan_file):
     port = free_port()
     for args in (["--interface", "remote", "--channel", f"ws://127.0.0.1:{port}/"],
                  ["--interface", "socketcan", "--channel", "nosuchcan9"],
                  ["--interface", "nosuchinterface", "--channel", "x"],
                  ["--interface", "virtual", "--channel", "x"],
                  ["--interface", "remote", "--channel", f"ws://127.0.0.1:{port}/", "--fault", "drive:2@0.5"]):
-        r = subprocess.run(WAITER + ["hil", "replay", str(gentle_plan), "--no-emulators", *args,
+        r = subprocess.run(WAITER + ["hil", "replay", str(gentle_plan_file), "--no-emulators", *args,
                                      "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60,
                            cwd=ROOT)
         lines = [line for line in r.stderr.splitlines() if not line.startswith("pybullet build time")]
         assert r.returncode == 2 and len(lines) == 1 and "error" in lines[0], (args, r.stderr)
     assert not (tmp_path / "o" / "hil.json").exists()
 
-
-if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "master":
-    sys.exit(master_main(sys.argv[2:]))

@@ -1,9 +1,12 @@
 """An independent CiA 402 master for the drives process: canopen's ``BaseNode402`` and CiA 301/402
 standard objects only, the drive's EDS as a vendor's device description, no project code.
 
-Run as ``python tests/cia402_master.py URL SCENARIO OUT_JSON [options]`` (``--help``); it writes
-what it saw to OUT_JSON and exits 0 when its scenario's own checks held, 1 otherwise. The tests
-(``test_hil_drives_profiles.py``) and ``benchmarks/drives_soak.py`` run it as a process of its own.
+Run as ``python tests/hil/drive/cia402_master.py CHANNEL SCENARIO OUT_JSON [options]`` (``--help``;
+CHANNEL is the python-can-remote bridge's ``ws://HOST:PORT/``, or with ``--interface socketcan``
+a SocketCAN channel such as ``vcan0``); it writes what it saw to OUT_JSON and exits 0 when its
+scenario's own checks held, 1 otherwise. The tests (``test_hil_drives_external.py``,
+``test_hil_drives_process.py``), ``benchmarks/hil.py --drives-paced`` and
+``benchmarks/drives_soak.py`` run it as a process of its own.
 
 Scenarios:
 - ``csp``: PDOs by SDO, CSP at ``--cycle-ms``, every drive enabled, joint 1 ``--amplitude-rad`` out
@@ -38,7 +41,7 @@ from pathlib import Path
 import canopen
 from canopen.profiles.p402 import BaseNode402
 
-EDS = Path(__file__).resolve().parents[1] / "hil" / "drive402.eds"
+EDS = Path(__file__).resolve().parents[3] / "hil" / "drive402.eds"
 NODES = (1, 2, 3, 4, 5, 6)
 UNIT = 1e-6  # the EDS's increment: 1e-6 rad, rad/s, rad/s^2
 TARGET_REACHED, ACK, FOLLOWING_ERROR = 0x400, 0x1000, 0x2000
@@ -48,7 +51,7 @@ HOLDING_TPDO_EVERY = 10
 class Cyclic(threading.Thread):
     """SYNC and (CSP) RPDO2 every cycle; records the SYNC send times."""
 
-    def __init__(self, net, nodes, cycle_s: float, csp: bool):
+    def __init__(self, net, nodes, cycle_s: float, csp: bool, interface: str = "remote"):
         super().__init__(daemon=True)
         self.net, self.nodes, self.cycle_s, self.csp = net, nodes, cycle_s, csp
         self.lock = threading.Lock()
@@ -58,7 +61,7 @@ class Cyclic(threading.Thread):
         self.sync_s: list[float] = []
         self.running = True
         self.sync_on = True
-        self._cork = Cork(net.bus)
+        self._cork = Cork(net.bus, interface)
 
     def run(self) -> None:
         try:  # a real-time thread where permitted (Linux, root or CAP_SYS_NICE), as a PLC's cyclic task
@@ -96,13 +99,16 @@ class Cyclic(threading.Thread):
 
 class Cork:
     """TCP_CORK around a cycle's frames on python-can-remote (through python-can's public
-    ``fileno``): SYNC and the six setpoints leave as one TCP segment, not seven."""
+    ``fileno``): SYNC and the six setpoints leave as one TCP segment, not seven. No-op on other
+    interfaces."""
 
-    def __init__(self, bus):
-        try:
-            self._sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_STREAM)
-        except (OSError, AttributeError, NotImplementedError):
-            self._sock = None
+    def __init__(self, bus, interface: str = "remote"):
+        self._sock = None
+        if interface == "remote":
+            try:
+                self._sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_STREAM)
+            except (OSError, AttributeError, NotImplementedError):
+                self._sock = None
 
     def __enter__(self):
         if self._sock is not None:
@@ -113,9 +119,9 @@ class Cork:
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
 
 
-def connect(url: str, cycle_s: float, moving: int):
+def connect(interface: str, channel: str, cycle_s: float, moving: int):
     net = canopen.Network()
-    net.connect(interface="remote", channel=url)
+    net.connect(interface=interface, channel=channel)
     nodes = [BaseNode402(n, str(EDS)) for n in NODES]
     emcy = {n: [] for n in NODES}
     for node in nodes:
@@ -314,19 +320,22 @@ def run_hm(args, net, nodes, emcy, cyclic: Cyclic, report: dict) -> bool:
     return homed and bool(sw & ACK) and not any(emcy.values())
 
 
-def profile_params(node, args) -> None:
-    node.sdo[0x6081].raw = int(round(args.velocity / UNIT))
-    node.sdo[0x6083].raw = int(round(args.accel / UNIT))
-    node.sdo[0x6084].raw = int(round(args.accel / UNIT))
-
-
-def run_pp(args, net, nodes, emcy, cyclic: Cyclic, report: dict) -> bool:
+def start_profile(args, net, nodes, cyclic: Cyclic, mode: str):
+    """SYNC running, ``--node`` in the profile mode ``mode`` with the profile's velocity and
+    accelerations, enabled: (node, its Watch)."""
     node = nodes[args.node - 1]
     start_sync(net, cyclic)
     watch = Watch(node)
-    node.op_mode = "PROFILED POSITION"
-    profile_params(node, args)
+    node.op_mode = mode
+    node.sdo[0x6081].raw = int(round(args.velocity / UNIT))
+    node.sdo[0x6083].raw = int(round(args.accel / UNIT))
+    node.sdo[0x6084].raw = int(round(args.accel / UNIT))
     enable([node])
+    return node, watch
+
+
+def run_pp(args, net, nodes, emcy, cyclic: Cyclic, report: dict) -> bool:
+    node, watch = start_profile(args, net, nodes, cyclic, "PROFILED POSITION")
     start = node.sdo[0x6064].raw
     target = start + int(round(args.distance_rad / UNIT))
     node.sdo[0x607A].raw = target
@@ -349,12 +358,7 @@ def run_pp(args, net, nodes, emcy, cyclic: Cyclic, report: dict) -> bool:
 
 
 def run_pv(args, net, nodes, emcy, cyclic: Cyclic, report: dict) -> bool:
-    node = nodes[args.node - 1]
-    start_sync(net, cyclic)
-    watch = Watch(node)
-    node.op_mode = "PROFILED VELOCITY"
-    profile_params(node, args)
-    enable([node])
+    node, watch = start_profile(args, net, nodes, cyclic, "PROFILED VELOCITY")
     node.sdo[0x60FF].raw = int(round(args.velocity / UNIT))
     t_cmd = time.perf_counter()  # the SDO answer came after the drive took it: later statuswords are the new target's
     reached = watch.wait(lambda sw: sw & TARGET_REACHED, 3.0, t_cmd)
@@ -381,9 +385,10 @@ SCENARIOS = {"csp": run_csp, "hm": run_hm, "pp": run_pp, "pv": run_pv}
 
 def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("url")
+    p.add_argument("channel", help="the bus: the bridge's ws://HOST:PORT/ (remote), or e.g. vcan0 (socketcan)")
     p.add_argument("scenario", choices=sorted(SCENARIOS))
     p.add_argument("out_json", type=Path)
+    p.add_argument("--interface", default="remote", help="python-can interface (default remote)")
     p.add_argument("--cycle-ms", type=float, default=2.0)
     p.add_argument("--move-s", type=float, default=2.0)
     p.add_argument("--hold-s", type=float, default=0.3)
@@ -405,8 +410,9 @@ def main(argv=None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
     sys.setswitchinterval(5e-4)  # the cyclic thread must not wait 5 ms for the GIL
     report = {"scenario": args.scenario, "ok": False}
-    net, nodes, emcy = connect(args.url, args.cycle_ms * 1e-3, 1 if args.scenario == "csp" else args.node)
-    cyclic = Cyclic(net, nodes, args.cycle_ms * 1e-3, csp=args.scenario == "csp")
+    net, nodes, emcy = connect(args.interface, args.channel, args.cycle_ms * 1e-3,
+                               1 if args.scenario == "csp" else args.node)
+    cyclic = Cyclic(net, nodes, args.cycle_ms * 1e-3, csp=args.scenario == "csp", interface=args.interface)
     gc.collect()
     gc.freeze()  # set-up's objects never scanned again,
     gc.disable()  # and no collection at all while the cycle runs (a gen-2 pass held SYNC 18 ms)

@@ -12,7 +12,7 @@ import pytest
 from hil.faults import FaultSpecError, parse_fault_specs
 from hil.replay import replay_log, replay_plan
 from hil.runner import NODE_IDS, HilConfig
-from test_hil_helpers import gentle_plan
+from support import gentle_plan
 
 
 @pytest.fixture(scope="module")

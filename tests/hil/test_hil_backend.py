@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from test_hil_helpers import gentle_plan
+from support import gentle_plan
 from waiter_env.env.protocols import Backend, make_backend
 
 

@@ -17,9 +17,9 @@ from hil.busload import DEFAULT_CYCLE_S, BusTiming, bus_load, check_bus_load
 from hil.master import cyclic_frame_bytes
 from hil.replay import replay_log, replay_plan
 from hil.runner import HilConfig
-from test_hil_helpers import gentle_plan
+from support import gentle_plan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +170,7 @@ def test_bus_layer_uses_public_python_can_only_and_runs_on_python_cans_virtual_b
         assert private not in source, private
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert re.search(r'"python-can>=4\.\d+(\.\d+)?,<5"', pyproject)
-    from test_hil_helpers import make_rig
+    from rigs import make_rig
     plan = gentle_plan(scenario, model, t_e=0.1, ds=0.002, n=8)
     traces = []
     for bus in (BusConfig(), BusConfig(interface="virtual", channel="waiter-test-public-api")):

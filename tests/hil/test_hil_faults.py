@@ -5,7 +5,8 @@ import pytest
 
 from hil.faults import FaultSpecError, parse_fault_specs
 from hil.runner import HilConfig
-from test_hil_helpers import gentle_plan, make_rig
+from rigs import make_rig
+from support import gentle_plan
 from waiter_env.robot.truth import TruthSpec
 
 

@@ -1,5 +1,5 @@
 """Issue 29's acceptance: ``waiter hil drives`` on a python-can-remote bridge, and in processes of
-their own canopen ``BaseNode402`` masters (``tests/cia402_master.py``: canopen and the EDS only, no
+their own canopen ``BaseNode402`` masters (``cia402_master.py`` beside this file: canopen and the EDS only, no
 project code) at the user's regime: a 2 ms cycle and the drives' default watchdog (3 cycles).
 
 One drives process serves every master of this module in turn: three CSP runs (one a 30 s
@@ -26,8 +26,8 @@ import pytest
 
 from hil.bridge import CAN_REALTIME, RemoteBridge, priority
 
-ROOT = Path(__file__).resolve().parents[1]
-MASTER = ROOT / "tests" / "cia402_master.py"
+ROOT = Path(__file__).resolve().parents[3]
+MASTER = Path(__file__).resolve().parent / "cia402_master.py"
 WAITER = [sys.executable, "-c", "import sys, waiter_cli; sys.exit(waiter_cli.main())"]
 NODES = (1, 2, 3, 4, 5, 6)
 DRIVES_RT = ["--realtime", "20"] if CAN_REALTIME else []

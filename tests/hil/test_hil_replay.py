@@ -7,24 +7,15 @@ import pytest
 
 from hil.replay import replay_log, replay_plan
 from hil.runner import HilConfig
-from test_hil_helpers import gentle_plan
+from support import gentle_plan
 from waiter_env.plant.backend import SimBackend
 
 
 @pytest.fixture(scope="module")
-def paper_plan(scenario):
-    """The planner's time-optimal plan (planners.ocp) when it exists, else a gentle plan."""
-    try:
-        from planners.ocp import plan
-    except ImportError:
-        return gentle_plan(scenario, scenario.robot_model(), t_e=1.2, ds=0.1, n=24), "gentle"
-    return plan(scenario), "ocp"
-
-
-@pytest.fixture(scope="module")
 def hil_run(scenario, paper_plan, tmp_path_factory):
+    """The paper's time-optimal plan (the session's ``paper_plan``) through HIL in lock-step."""
     out = tmp_path_factory.mktemp("hil")
-    return replay_plan(scenario, paper_plan[0], out, progress=False), out
+    return replay_plan(scenario, paper_plan, out, progress=False), out
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +24,7 @@ def direct_run(scenario, paper_plan):
     the plan's own feed-forward model (nominal, friction included): max tracking error, final slip."""
     from waiter_env.control import FeedForward
     from waiter_env.run.execute import execute_plan
-    plan = paper_plan[0]
+    plan = paper_plan
     with SimBackend(scenario, q0=plan.q[0]) as sim:
         trace = execute_plan(plan, sim, FeedForward(scenario.robot_model()), settle_s=0.1, progress=False)
     summary = trace.summary(scenario.limits.tau_max_nm)
@@ -58,7 +49,7 @@ def test_paper_plan_through_hil_cups_slip_less_than_1mm(hil_run, direct_run):
 
 def test_paper_plan_can_log_replays_to_an_identical_trace(scenario, hil_run, paper_plan, tmp_path):
     result, out = hil_run
-    again = replay_log(scenario, out / "hil.log", tmp_path, q0=paper_plan[0].q[0], progress=False)
+    again = replay_log(scenario, out / "hil.log", tmp_path, q0=paper_plan.q[0], progress=False)
     for key in ("q", "qd", "tau_nm"):
         assert np.array_equal(again.trace[key], result.trace[key]), key
     assert again.summary["final_cup_slip_m"] == result.summary["final_cup_slip_m"]
