@@ -62,6 +62,20 @@ def decode_command(cw: int) -> str | None:
     return None
 
 
+# the controlword's transitions (CiA 402's state machine): state -> {command: next state}; 13-15
+# (faults) are ``fault``, ``fault_reaction_done`` and the fault reset, 16 depends on 0x605A
+TRANSITIONS = {
+    SWITCH_ON_DISABLED: {"shutdown": READY_TO_SWITCH_ON},  # 2
+    READY_TO_SWITCH_ON: {"switch on": SWITCHED_ON, "enable operation": OPERATION_ENABLED,  # 3, 3 + 4
+                         "disable voltage": SWITCH_ON_DISABLED, "quick stop": SWITCH_ON_DISABLED},  # 7
+    SWITCHED_ON: {"enable operation": OPERATION_ENABLED, "shutdown": READY_TO_SWITCH_ON,  # 4, 6
+                  "disable voltage": SWITCH_ON_DISABLED, "quick stop": SWITCH_ON_DISABLED},  # 10
+    OPERATION_ENABLED: {"switch on": SWITCHED_ON, "shutdown": READY_TO_SWITCH_ON,  # 5, 8
+                        "disable voltage": SWITCH_ON_DISABLED, "quick stop": QUICK_STOP_ACTIVE},  # 9, 11
+    QUICK_STOP_ACTIVE: {"disable voltage": SWITCH_ON_DISABLED},  # 12
+}
+
+
 @dataclass
 class StateMachine:
     """The drive's CiA 402 state; ``quick_stop_option`` is 0x605A (0-2: end in SWITCH ON DISABLED,
@@ -90,36 +104,10 @@ class StateMachine:
             return self.state
         if s == FAULT_REACTION_ACTIVE or cw & FAULT_RESET_BIT:
             return self.state
-        if s == SWITCH_ON_DISABLED and cmd == "shutdown":
-            self.state = READY_TO_SWITCH_ON  # 2
-        elif s == READY_TO_SWITCH_ON:
-            if cmd == "switch on":
-                self.state = SWITCHED_ON  # 3
-            elif cmd == "enable operation":
-                self.state = OPERATION_ENABLED  # 3 + 4
-            elif cmd in ("disable voltage", "quick stop"):
-                self.state = SWITCH_ON_DISABLED  # 7
-        elif s == SWITCHED_ON:
-            if cmd == "enable operation":
-                self.state = OPERATION_ENABLED  # 4
-            elif cmd == "shutdown":
-                self.state = READY_TO_SWITCH_ON  # 6
-            elif cmd in ("disable voltage", "quick stop"):
-                self.state = SWITCH_ON_DISABLED  # 10
-        elif s == OPERATION_ENABLED:
-            if cmd == "switch on":
-                self.state = SWITCHED_ON  # 5
-            elif cmd == "shutdown":
-                self.state = READY_TO_SWITCH_ON  # 8
-            elif cmd == "disable voltage":
-                self.state = SWITCH_ON_DISABLED  # 9
-            elif cmd == "quick stop":
-                self.state = QUICK_STOP_ACTIVE  # 11
-        elif s == QUICK_STOP_ACTIVE:
-            if cmd == "disable voltage":
-                self.state = SWITCH_ON_DISABLED  # 12
-            elif cmd == "enable operation" and self.quick_stop_option >= 5:
-                self.state = OPERATION_ENABLED  # 16
+        if s == QUICK_STOP_ACTIVE and cmd == "enable operation" and self.quick_stop_option >= 5:
+            self.state = OPERATION_ENABLED  # 16
+        else:
+            self.state = TRANSITIONS.get(s, {}).get(cmd, s)
         return self.state
 
     def fault(self) -> None:

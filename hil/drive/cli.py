@@ -8,6 +8,13 @@ import sys
 from pathlib import Path
 
 EXIT_INTERRUPTED = 130
+DESCRIPTION = """\
+Run the six CiA 402 drive emulators coupled to the PyBullet plant (arm, tray, cups), paced to
+wall-clock time at their 400 us loop, on a python-can bus, until Ctrl-C or --seconds. The drives
+come up commissioned for their axes: a master needs only CiA 301/402 standard objects (NMT, SDO,
+PDO mapping, 0x6040/0x6041, 0x6060/0x6061, 0x607A, 0x6064, 0x1006/0x60C2, heartbeat, EMCY).
+Writes the CAN log, hil_trace.npz, hil.json and hil_drive_states.png to --out; exit 1 if a cup
+slid or fell or a drive faulted, 130 on Ctrl-C."""
 SIGNAL_EXIT = {"SIGINT": 130, "SIGTERM": 128 + signal.SIGTERM}
 
 
@@ -26,13 +33,7 @@ def register_drives(hsub: argparse._SubParsersAction) -> None:
     from waiter_env.cli import add_scenario_option, add_truth_option
 
     p = hsub.add_parser(
-        "drives", help="serve the six emulated drives and the arm to a master of your own",
-        description="Run the six CiA 402 drive emulators coupled to the PyBullet plant (arm, tray, cups), paced "
-                    "to wall-clock time at their 400 us loop, on a python-can bus, until Ctrl-C or --seconds. "
-                    "The drives come up commissioned for their axes: a master needs only CiA 301/402 standard "
-                    "objects (NMT, SDO, PDO mapping, 0x6040/0x6041, 0x6060/0x6061, 0x607A, 0x6064, 0x1006/0x60C2, "
-                    "heartbeat, EMCY). Writes the CAN log, hil_trace.npz, hil.json and hil_drive_states.png to "
-                    "--out; exit 1 if a cup slid or fell or a drive faulted, 130 on Ctrl-C.",
+        "drives", help="serve the six emulated drives and the arm to a master of your own", description=DESCRIPTION,
         epilog="examples:\n  waiter hil drives --channel vcan0 --out logs/drives\n"
                "  waiter hil drives --interface remote --channel ws://127.0.0.1:54701/ --out logs/drives\n"
                "  waiter hil drives --bridge 127.0.0.1:54701 --seconds 60 --out logs/drives",

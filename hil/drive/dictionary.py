@@ -31,6 +31,13 @@ from .node import ABORT_MAX_BELOW_MIN, ABORT_VALUE_RANGE
 
 SYNC_COB_ID = 0x80
 CYCLIC_SETPOINTS = (0x607A, 0x60B1, 0x60B2, 0x60FF, 0x6071)
+# the objects the loop caches (``DriveParams``): index -> (attribute, SI value of one increment) ...
+SCALED = {0x6065: ("fe_window_rad", POSITION_UNIT_RAD), 0x6066: ("fe_timeout_s", 1e-3),
+          0x6085: ("qs_decel_rad_s2", ACCEL_UNIT_RAD_S2), 0x6084: ("profile_decel_rad_s2", ACCEL_UNIT_RAD_S2),
+          0x6076: ("rated_torque_nm", 1e-3), 0x6067: ("position_window_rad", POSITION_UNIT_RAD),
+          0x1006: ("comm_cycle_s", 1e-6)}
+# ... and index -> attribute of the integer options
+OPTIONS = {0x605E: "fault_reaction", 0x6072: "max_torque_permille", 0x2021: "loss_reaction", 0x6007: "abort_connection"}
 
 
 @dataclass
@@ -170,23 +177,14 @@ class DriveDictionary:
     def _param(self, index, subindex, value) -> None:
         p = self.p
         self.profile.p.update(index, subindex, value)  # the profile objects (0x6081-0x609A, 0x6084)
-        if index == 0x6065:
-            p.fe_window_rad = value * POSITION_UNIT_RAD
-        elif index == 0x6066:
-            p.fe_timeout_s = value * 1e-3
+        if index in SCALED:
+            name, unit = SCALED[index]
+            setattr(p, name, value * unit)
+        elif index in OPTIONS:
+            setattr(p, OPTIONS[index], int(value))
         elif index == 0x605A:
             p.quick_stop_option = int(value)
             self.sm.quick_stop_option = int(value)
-        elif index == 0x605E:
-            p.fault_reaction = int(value)
-        elif index == 0x6085:
-            p.qs_decel_rad_s2 = value * ACCEL_UNIT_RAD_S2
-        elif index == 0x6084:
-            p.profile_decel_rad_s2 = value * ACCEL_UNIT_RAD_S2
-        elif index == 0x6076:
-            p.rated_torque_nm = value * 1e-3
-        elif index == 0x6072:
-            p.max_torque_permille = int(value)
         elif index == 0x607D:
             if subindex == 1:
                 p.pos_min_rad = value * POSITION_UNIT_RAD
@@ -194,14 +192,6 @@ class DriveDictionary:
                 p.pos_max_rad = value * POSITION_UNIT_RAD
         elif index == 0x2020:
             p.loss_limit = max(1, int(value))
-        elif index == 0x2021:
-            p.loss_reaction = int(value)
-        elif index == 0x6007:
-            p.abort_connection = int(value)
-        elif index == 0x6067:
-            p.position_window_rad = value * POSITION_UNIT_RAD
-        elif index == 0x1006:
-            p.comm_cycle_s = value * 1e-6
         elif index == 0x60C2:
             value_, exponent = (value, self.node.value(0x60C2, 2)) if subindex == 1 else \
                 (self.node.value(0x60C2, 1), value)
