@@ -37,7 +37,7 @@ def plot_replay(trace: dict, out_dir: str | Path, t_e_s: float | None = None, ev
     ``out_dir``; returns their paths.
 
     Args:
-        trace: the arrays of ``runner.Trace`` (``hil_trace.npz``).
+        trace: the arrays of ``loop.Trace`` (``hil_trace.npz``).
         t_e_s: the plan's duration, s (a dotted line).
         events: the drives' events as in hil.json's ``drive_events`` (dicts with t_s, node_id,
             what, code).

@@ -396,7 +396,7 @@ def test_tpdo_event_timer_and_a_mode_change_reach_base_node_402(bench):
     assert len(bench.frames(0x182)) - n0 == 10
     node.sdo[0x6060].raw = cia402.MODE_CSV
     assert bench.frames(0x182)[-1].data[2] == cia402.MODE_CSV
-    # BaseNode402.op_mode waits (wall clock) for this periodic TPDO: tests/test_hil_basenode402.py
+    # BaseNode402.op_mode waits (wall clock) for this periodic TPDO: test_hil_basenode402.py
     assert node.tpdo_values[0x6061] == cia402.MODE_CSV
 
 
