@@ -34,7 +34,7 @@ from planners.identification.clearance import Clearance  # noqa: E402
 from planners.identification.excitation import (ConditionObjective, ExcitationConfig,  # noqa: E402
                                                 ExcitationConstraints, ExcitationLimits, optimize_excitation,
                                                 seeded_start)
-from planners.identification.excitation_store import excitation_for  # noqa: E402
+from planners.identification.excitation.store import excitation_for  # noqa: E402
 from planners.identification.measurement import MeasurementConfig, process, run_on_plant  # noqa: E402
 from planners.identification.pipeline import fit  # noqa: E402
 from waiter_env.scenario import load_scenario  # noqa: E402

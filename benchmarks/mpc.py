@@ -16,7 +16,7 @@ import numpy as np
 
 from planners.mpc import MpcConfig, MpcPolicy
 from planners.ocp import OcpOptions, plan
-from planners.policies import PlannedTrajectoryPolicy
+from waiter_env.env.policies import PlannedTrajectoryPolicy
 from waiter_env.env.waiter import WaiterEnv
 from waiter_env.scenario import load_scenario
 

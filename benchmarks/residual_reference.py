@@ -13,7 +13,7 @@ import json
 import numpy as np
 
 from planners import bench
-from planners.rl_residual import ResidualConfig
+from planners.rl.residual import ResidualConfig
 from waiter_env.scenario import load_scenario
 
 

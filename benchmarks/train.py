@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from planners.rl import TrainConfig, train, vector_env
-from planners.rl_residual import ResidualConfig
+from planners.rl.residual import ResidualConfig
 
 N_STEPS = 1024  # rollout length per worker
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from waiter_env.options import register_modules
 
-COMMAND_MODULES = ("planners.identification.cli", "planners.plan_cli", "planners.rl_cli")
+COMMAND_MODULES = ("planners.identification.cli", "planners.ocp.cli", "planners.rl.cli", "planners.bench.cli")
 
 
 def register(sub) -> None:

@@ -35,8 +35,8 @@ from waiter_env.scenario import Scenario
 from waiter_env.trajectory import joint_trajectory, propagate, sample_chain
 
 from .ocp import OcpOptions, WaiterOcp, planning_model
-from .ocp_nlp import TranscriptionCache
-from .policies import _chain_state, _deadbeat_gain
+from .ocp.nlp import TranscriptionCache
+from waiter_env.env.policies import chain_state, deadbeat_gain
 from .toppra_baseline import BaselineError, plan_level_tray
 
 
@@ -190,7 +190,7 @@ class MpcPolicy:
                            f"{self.control_dt_s} s")
         self.margin = scenario.limits.margin
         self.jerk_max = scenario.limits.chain_jerk_max
-        self._gain = _deadbeat_gain(self.control_dt_s, 3)
+        self._gain = deadbeat_gain(self.control_dt_s, 3)
         options = OcpOptions(n_intervals=config.n_intervals, progress=False, level_check=False, refinements=0,
                              warm_max_iter=config.max_iter, max_wall_s=None, tol=config.tol)
         self.model = planning_model(scenario, model, options)
@@ -216,7 +216,7 @@ class MpcPolicy:
         self._draft = None  # (Motion, solve) of a re-plan its budget cut short, carried on by the next
         start = time.perf_counter()
         # the motions in force one after another, each from its t0_s on (a re-plan's from one period later)
-        self.segments = [self._first_plan(_chain_state(obs))]
+        self.segments = [self._first_plan(chain_state(obs))]
         self.log.initial_s = time.perf_counter() - start
         self.next_replan_s = self.config.period_s
 
@@ -273,13 +273,13 @@ class MpcPolicy:
     def _track(self, obs: np.ndarray, t: float) -> np.ndarray:
         """``PlannedTrajectoryPolicy``'s dead-beat step onto the motion three steps ahead."""
         h = 3 * self.control_dt_s
-        e = (self._target(t + h) - propagate(_chain_state(obs), np.zeros(4), h)).reshape(3, 4)
+        e = (self._target(t + h) - propagate(chain_state(obs), np.zeros(4), h)).reshape(3, 4)
         return np.clip(self._gain @ e / self.jerk_max, -1.0, 1.0).astype(np.float32)
 
     def _watch_cups(self, obs: np.ndarray, t: float) -> bool:
         """Update the belief from the camera and the demand along the reference (module docstring);
         True when a cup has just slipped for the first time."""
-        q, qd, qdd = joint_trajectory(self.model, self._path, _chain_state(obs)[None])
+        q, qd, qdd = joint_trajectory(self.model, self._path, chain_state(obs)[None])
         f = self._seen.cup_specific_forces(q[0], qd[0], qdd[0])
         demand = np.where(f[:, 2] > 0, np.hypot(f[:, 0], f[:, 1]) / np.maximum(f[:, 2], 1e-9), np.inf)
         offsets = self._offsets(obs)

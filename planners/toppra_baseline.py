@@ -24,10 +24,9 @@ from toppra.interpolator import AbstractGeometricPath
 
 from waiter_env.errors import WaiterError
 from waiter_env.robot.model import RobotModel
+from waiter_env.robot.symbolic import SymbolicPath, SymbolicRobot, level_joint_motion
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory
-
-from .symbolic import SymbolicPath, SymbolicRobot, level_joint_motion
 
 FRICTION_CONE_FACETS = 16
 

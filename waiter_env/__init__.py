@@ -19,7 +19,8 @@ step), so that ``gym.make`` adds Gymnasium's ``TimeLimit`` and its wrappers that
 """
 import gymnasium as _gym
 
-from .scenario import PAPER_SCENARIO, Scenario, load_scenario
+from .lazy import exports_of as _exports_of
+from .lazy import lazy_exports as _lazy_exports
 
 ENV_ID = "waiter_env/Waiter-v0"
 TORQUE_ENV_ID = "waiter_env/Waiter-torque-v0"
@@ -38,5 +39,8 @@ for _id, _kwargs in _KWARGS.items():
     if _id not in _gym.registry:
         _gym.register(id=_id, entry_point=_ENTRY_POINT, kwargs=_kwargs, max_episode_steps=MAX_EPISODE_STEPS)
 
+# the scenario's names load on first use: ``import waiter_env.errors`` imports no SciPy
+_EXPORTS = _exports_of({".scenario": ("PAPER_SCENARIO", "Scenario", "load_scenario")})
+__getattr__ = _lazy_exports(__name__, _EXPORTS)
 __all__ = ["ENV_ID", "ENV_IDS", "MAX_EPISODE_S", "PAPER_SCENARIO", "RANDOMIZED_ENV_ID", "TORQUE_ENV_ID",
            "Scenario", "load_scenario"]

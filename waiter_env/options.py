@@ -17,8 +17,9 @@ def register_modules(sub: argparse._SubParsersAction, names) -> None:
             module.register(sub)
 
 
-def add_scenario_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+def add_scenario_option(p: argparse.ArgumentParser, what: str = "scenario") -> None:
+    """``--scenario FILE``, the paper's by default; ``what`` names it in the help ("nominal scenario")."""
+    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help=f"{what} TOML (default: the paper's)")
 
 
 def add_truth_option(p: argparse.ArgumentParser) -> None:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from waiter_env.options import add_truth_option, with_truth_seed
-from waiter_env.scenario import PAPER_SCENARIO, load_scenario
+from waiter_env.options import add_scenario_option, add_truth_option, with_truth_seed
+from waiter_env.scenario import load_scenario
 
 from .errors import IdentificationError
 
@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                "planners/assets/excitation_paper.json --out logs\n"
                "                       # regenerate the shipped excitation")
     p.add_argument("--out", type=Path, default=Path("logs"), help="folder for identified.json and identification.png")
-    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+    add_scenario_option(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the excitation start and the noise")
     p.add_argument("--harmonics", type=int, default=5, help="N_F, harmonics of the Fourier series (eq. 4)")
     p.add_argument("--w0", type=float, default=0.8, help="base frequency w0 in rad/s (eq. 4)")
@@ -59,7 +59,7 @@ def config_from_args(args):
     """The IdentifyConfig of the command-line options, validated."""
     from waiter_env.plant.simulation import MeasurementNoise
 
-    from .excitation import ExcitationConfig
+    from .excitation.config import ExcitationConfig
     from .measurement import MeasurementConfig
     from .pipeline import IdentifyConfig
 
@@ -91,7 +91,7 @@ def cmd_identify(args) -> int:
     v, exc = result.verification, result.excitation
     print(f"waiter identify: excitation: {source_line(exc.source)}", file=sys.stderr)
     if args.save_excitation is not None:
-        from .excitation_store import save_stored
+        from .excitation.store import save_stored
         print(f"waiter identify: excitation saved to {save_stored(args.save_excitation, exc)}", file=sys.stderr)
     print(f"base parameters: {result.base.n_base} (of 72 standard, friction included)")
     print(f"excitation: cond(information) {exc.cond_start:.4g} at the seeded start -> "

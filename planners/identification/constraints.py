@@ -11,7 +11,7 @@ from waiter_env.robot.model import RobotModel
 from waiter_env.scenario import Scenario
 
 from .clearance import Clearance
-from .excitation_config import ExcitationConfig
+from .excitation.config import ExcitationConfig
 from .fourier import FourierTrajectory, fourier_basis, period_grid, rest_constraint_matrix
 from .sensitivity import RegressorJacobians
 

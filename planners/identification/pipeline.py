@@ -8,16 +8,18 @@ from pathlib import Path
 import numpy as np
 
 from waiter_env.atomic import write_json
-from waiter_env.scenario import Scenario
 from waiter_env.robot.truth import true_robot_model
+from waiter_env.scenario import Scenario
 
 from .base_parameters import BaseParameters, find_base_parameters
 from .clearance import Clearance
 from .estimation import Estimate, weighted_least_squares
-from .excitation import ExcitationConfig, ExcitationLimits, ExcitationResult, seeded_start
-from .excitation_store import excitation_for
+from .constraints import ExcitationLimits
+from .excitation.config import ExcitationConfig
+from .excitation.optimize import ExcitationResult, seeded_start
+from .excitation.store import excitation_for
 from .measurement import MeasurementConfig, ProcessedData, process, run_on_plant
-from .regressor import standard_names, stacked_regressor
+from .regressor import stacked_regressor, standard_names
 from .verification import base_parameter_error, plot_verification, verify
 
 VERIFICATION_SEED_OFFSET = 1000
@@ -50,7 +52,7 @@ class IdentifyConfig:
     """Settings of a whole identification run (seeded: the same seed gives the same file).
 
     ``optimize_excitation`` re-optimizes the excitation even when a stored one matches
-    (``excitation_store``); by default a matching stored result is loaded instead.
+    (``excitation.store``); by default a matching stored result is loaded instead.
 
     ``remeasure``: how many times the excitation is measured again with the last estimate's
     feed-forward and refitted. The first run tracks with the nominal model's feed-forward, whose

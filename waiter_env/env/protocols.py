@@ -1,6 +1,6 @@
 """The two small protocols through which WaiterEnv meets the outside: policies and backends.
 
-``Policy``: anything with ``act(obs) -> action`` (planners.policies, an SB3 model wrapper, ...).
+``Policy``: anything with ``act(obs) -> action`` (waiter_env.env.policies, an SB3 model wrapper, ...).
 
 ``Backend``: what WaiterEnv and ``waiter run`` drive, block by block, on the plant's 400 us grid.
 A backend is chosen by name and imported lazily (waiter_env never imports hil):

@@ -1,5 +1,5 @@
 """Domain randomization of WaiterEnv: the world of an episode, drawn as ``waiter bench`` draws its
-randomized family (planners/bench.py):
+randomized family (planners/bench/config.py):
 
   mu x U(1 - mu_spread, 1 + mu_spread); each cup's (x, y) in E shifted by U(-cup_shift_m, cup_shift_m);
   a seeded random true robot (``TruthSpec.random``, link masses 5-20 % off, centres of mass

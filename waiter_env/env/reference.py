@@ -5,7 +5,7 @@ rates of eqs. 15-16) evaluated at the step's two ends with scalar math (the same
 ``wrist_ik``, through their ``ops`` namespace), and a quintic Hermite polynomial in between that
 matches position, rate and acceleration at both ends. Within a step the jerk is constant, so the
 motion is analytic there and the interpolation error is of order h^6 q^(6) / 46080: about 1e-12
-rad at h = 10 ms for the paper's plan (tests/test_env.py compares it with the IK at every sample).
+rad at h = 10 ms for the paper's plan (tests/waiter_env/test_env.py compares it with the IK at every sample).
 Near the ends of the path, where s is pinned, it falls back to the IK at every sample.
 """
 from __future__ import annotations

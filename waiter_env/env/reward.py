@@ -34,7 +34,7 @@ Trying must pay: no way to end an episode scores better than a slow success.
     and limit terms stay below 9.95 beats every other ending. The naive slow motion of
     ``waiter bench`` (6.5 s) returns 13.2 on the paper's world; standing still or pushing
     backwards times out at -10, quitting by sliding the cups returns -79 or less
-    (tests/test_env_conventions.py).
+    (tests/waiter_env/test_env_conventions.py).
 """
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ identification see the nominal model (``Scenario.robot_model``) or what they mea
 
 ``true_robot_model`` exists to *judge* results against the robot that was simulated (the
 identification's base-parameter error, the torques a plan really needs). Nothing that decides a
-motion may call it; ``tests/test_truth.py`` holds that apart.
+motion may call it; ``tests/waiter_env/test_truth.py`` holds that apart.
 
 Sizes of the paper's truth (``scenarios/paper.toml``) and of ``TruthSpec.random``:
 - masses 5-20 % off: CAD and datasheet masses leave out cables, dress pack, brakes and grease;

@@ -72,8 +72,7 @@ def record_plan(plan, config: GifConfig = GifConfig(), feedforward: str = "nomin
     """
     from tqdm import tqdm
 
-    from planners.policies import PlannedTrajectoryPolicy
-
+    from ..env.policies import PlannedTrajectoryPolicy
     from ..env.waiter import EnvConfig, WaiterEnv
 
     env_config = EnvConfig(render_size=config.size, feedforward=feedforward,

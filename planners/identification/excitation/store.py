@@ -8,7 +8,7 @@ gravity, the base parameters' independent columns, the limits, the torque weight
 clearance's cap and floor, the ExcitationConfig, the seed, and ``REVISION``. The plant's
 ``[truth]`` is not among them: the optimization never sees it. ``excitation_for`` loads the
 stored result whose key matches and optimizes otherwise; a file it cannot read is skipped with a
-one-line warning (logger ``planners.identification.excitation_store``).
+one-line warning (logger ``planners.identification.excitation.store``).
 
 Regenerate the paper's file after changing the scenario's robot or limits, the URDF, the
 ExcitationConfig defaults or the optimization's code (then bump ``REVISION`` too), and commit it::
@@ -33,15 +33,15 @@ from pathlib import Path
 import numpy as np
 
 from waiter_env.atomic import write_json
-from waiter_env.robot.model import RobotModel
 from waiter_env.plant.simulation import FLOOR_Z_M
+from waiter_env.robot.model import RobotModel
 
-from .base_parameters import BaseParameters
-from .clearance import Clearance
-from .errors import IdentificationError
-from .excitation import ExcitationConfig, ExcitationLimits, ExcitationResult, optimize_excitation
+from ..base_parameters import BaseParameters
+from ..clearance import Clearance
+from ..errors import IdentificationError
+from .optimize import ExcitationConfig, ExcitationLimits, ExcitationResult, optimize_excitation
 
-ASSETS_DIR = Path(__file__).resolve().parents[1] / "assets"
+ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"
 PAPER_ASSET = ASSETS_DIR / "excitation_paper.json"
 FORMAT = "waiter stored excitation (planners/identification/excitation_store.py)"
 REVISION = 1  # bump when a change to the optimization's code changes its result

@@ -5,7 +5,7 @@ nothing else. ``rl_zoo3.record_video`` has no such flag (rl-baselines3-zoo issue
 interpreter does not know the ids; this runs it, or any of the zoo's scripts, after importing
 ``waiter_env`` and ``planners``, which register every id the project ships::
 
-    python -m planners.zoo record_video --algo ppo --env WaiterResidual-v0 -f logs -n 600
+    python -m planners.rl.zoo record_video --algo ppo --env WaiterResidual-v0 -f logs -n 600
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ SCRIPTS = ("train", "enjoy", "record_video", "record_training")
 
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in SCRIPTS:
-        print(f"usage: python -m planners.zoo {{{','.join(SCRIPTS)}}} [the script's arguments]", file=sys.stderr)
+        print(f"usage: python -m planners.rl.zoo {{{','.join(SCRIPTS)}}} [the script's arguments]", file=sys.stderr)
         return 2
     script, *rest = argv
     sys.argv = [f"rl_zoo3.{script}", *rest]

@@ -6,7 +6,8 @@ from pathlib import Path
 
 from waiter_env.atomic import check_output_folder
 from waiter_env.errors import WaiterError
-from waiter_env.scenario import N_INTERVALS_RANGE, PAPER_SCENARIO, load_scenario
+from waiter_env.options import add_scenario_option
+from waiter_env.scenario import N_INTERVALS_RANGE, load_scenario
 
 
 class PlanOptionError(WaiterError, ValueError):
@@ -19,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Solve the paper's OCP (eqs. 20-33) by direct multiple shooting and write the trajectory "
                     "file (plan.npz + plan.json) and the plots of Figs. 4-10 into --out.",
         epilog="example: waiter plan --out logs/plan --model logs/identified.json")
-    p.add_argument("--scenario", default=str(PAPER_SCENARIO), help="scenario TOML (default: the paper's)")
+    add_scenario_option(p)
     p.add_argument("--model", default=None, help="identified model (identified.json); default: nominal URDF model")
     p.add_argument("--out", type=Path, default=Path("logs/plan"), help="output folder (default logs/plan)")
     p.add_argument("--mu", type=float, default=None,
@@ -45,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_plan(args) -> int:
     from waiter_env.robot.identified import identified_model
 
-    from .ocp import OcpOptions, plan
+    from .planning import OcpOptions, plan
     from .plot_alongside import PlotsAlongside
 
     check_output_folder(args.out)

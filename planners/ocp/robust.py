@@ -25,9 +25,9 @@ from waiter_env.robot.model import N_JOINTS, N_LINK_PARAMS, RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.uncertainty import box_corners
 
-from .errors import PlanningError
-from .ocp_feasibility import holding_violation
-from .toppra_baseline import BaselineError, plan_level_tray
+from ..errors import PlanningError
+from ..toppra_baseline import BaselineError, plan_level_tray
+from .feasibility import holding_violation
 
 RANGES = ("mu", "cup_position_m", "com_height_factor", "cup_mass_factor")
 

@@ -16,13 +16,13 @@ from tqdm import tqdm
 
 from waiter_env.robot.model import RobotModel
 
-from .base_parameters import BaseParameters
-from .clearance import Clearance
-from .conditioning import ConditionObjective
-from .constraints import ExcitationConstraints, ExcitationLimits, check_excitation, coefficient_bounds
-from .errors import IdentificationError
-from .excitation_config import ExcitationConfig
-from .fourier import FourierTrajectory, period_grid
+from ..base_parameters import BaseParameters
+from ..clearance import Clearance
+from ..conditioning import ConditionObjective
+from ..constraints import ExcitationConstraints, ExcitationLimits, check_excitation, coefficient_bounds
+from ..errors import IdentificationError
+from .config import ExcitationConfig
+from ..fourier import FourierTrajectory, period_grid
 
 __all__ = ["ConditionObjective", "ExcitationConfig", "ExcitationConstraints", "ExcitationLimits",
            "ExcitationResult", "check_excitation", "optimize_excitation", "seeded_start"]
@@ -34,7 +34,7 @@ N = 6
 class ExcitationResult:
     """The seeded start and the optimized excitation, with their condition numbers (of the
     weighted information matrix) and the fine-grid checks. ``source`` says where it came from
-    (``excitation_store``: "optimized" or "stored", with the stored file's name and key)."""
+    (``store``: "optimized" or "stored", with the stored file's name and key)."""
 
     start: FourierTrajectory
     optimized: FourierTrajectory

@@ -62,8 +62,9 @@ from scipy.linalg import expm
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
-from . import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
-from .policies import _chain_state, _deadbeat_gain
+from .. import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
+from waiter_env.env.policies import chain_state, deadbeat_gain
+
 OBS_SIZE = 26
 G = 9.81
 MU_NOMINAL = 0.34
@@ -153,7 +154,7 @@ class ResidualConfig:
 
 def toppra_reference(known: Scenario) -> Trajectory:
     """The bench's ``toppra`` motion for ``known``: TOPP-RA's level-tray s(t) as a Trajectory."""
-    from .toppra_baseline import level_tray_trajectory, plan_level_tray
+    from ..toppra_baseline import level_tray_trajectory, plan_level_tray
 
     model = known.robot_model()
     base = plan_level_tray(known, model)
@@ -172,7 +173,7 @@ class ResidualReference:
 
     def __init__(self, known: Scenario, trajectory: Trajectory | None = None, control_dt_s: float = 0.01,
                  n_grid: int = 1001):
-        from .toppra_baseline import LevelTrayPath
+        from ..toppra_baseline import LevelTrayPath
 
         self.known = known
         self.model = known.robot_model()
@@ -252,7 +253,7 @@ class ResidualController:
         self.cfg = ResidualConfig.from_dict(config) if isinstance(config, dict) else (config or ResidualConfig())
         self.dt = float(control_dt_s)
         self.H = self.cfg.horizon_steps
-        self._gain = _deadbeat_gain(self.dt, self.H)
+        self._gain = deadbeat_gain(self.dt, self.H)
         self._Ad, self._Bd = critical_filter(3, self.cfg.tilt_omega, self.dt)
         self._AdH = np.linalg.matrix_power(self._Ad, self.H)
         self._BdH = sum(np.linalg.matrix_power(self._Ad, k) @ self._Bd for k in range(self.H))
@@ -279,7 +280,7 @@ class ResidualController:
     def observation(self, obs: np.ndarray) -> np.ndarray:
         """The agent's observation (OBS_SIZE,) float32 from WaiterEnv's raw observation."""
         obs = np.asarray(obs, float)
-        x = _chain_state(obs)
+        x = chain_state(obs)
         f = self.ref.model.cup_specific_forces(*self._commanded_joints(x))
         ft = np.hypot(f[:, 0], f[:, 1])
         stick = float(np.max(ft / (self.ref.mu * np.maximum(f[:, 2], 1e-6))))
@@ -316,7 +317,7 @@ class ResidualController:
     def command(self, action, obs: np.ndarray) -> np.ndarray:
         """Normalized jerk (4,) for this step; advances the clock and the tilt filter by one step."""
         a = np.clip(np.asarray(action, float).reshape(-1), -1.0, 1.0)
-        x = _chain_state(np.asarray(obs, float))
+        x = chain_state(np.asarray(obs, float))
         if self.tau >= self.ref.t_e:
             theta_des = np.zeros(2)
         else:

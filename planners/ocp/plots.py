@@ -16,7 +16,7 @@ from waiter_env.robot.model import RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory
 
-from .ocp_check import cup_motion
+from .check import cup_motion
 
 
 def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: str | Path) -> list[Path]:

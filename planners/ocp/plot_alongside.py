@@ -22,7 +22,7 @@ class PlotError(WaiterError, RuntimeError):
 
 
 def _draw(traj, scenario, model, folder: Path, errors) -> None:
-    from .ocp_plots import plot_plan
+    from .plots import plot_plan
 
     try:
         plot_plan(traj, scenario, model, folder)
@@ -60,7 +60,7 @@ class PlotsAlongside:
     def finish(self) -> list[Path]:
         """Wait for the figures and move them next to the plan; returns their paths."""
         if self.process is None:
-            from .ocp_plots import plot_plan
+            from .plots import plot_plan
 
             return plot_plan(self.traj, self.scenario, self.model, self.out)
         self.process.join()
