@@ -23,6 +23,13 @@ def clearance(scenario):
         yield c
 
 
+@pytest.fixture(scope="session")
+def paper_plan(scenario):
+    """The time-optimal plan of the paper's scenario on the nominal model (~10 s), once per session."""
+    ocp = pytest.importorskip("planners.ocp")
+    return ocp.plan(scenario, options=ocp.OcpOptions(progress=False))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261214)

@@ -7,39 +7,20 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 
 import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import waiter_cli
 from planners.ocp import OcpOptions, PlanningError, PlanningTimeout, plan
 from waiter_env.atomic import STALE_PART_S, atomic_path, write_json
 from waiter_env.errors import WaiterError
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
+from support import PAPER_RAW, assert_one_line, cli, own_lines
 
-PAPER_RAW = tomllib.loads(PAPER_SCENARIO.read_text())
 # joint 2 holds the arm at the start (472 N m of 477 allowed) but not halfway (494 N m at s = 0.5)
 HALFWAY_INFEASIBLE_TAU_MAX_NM = [1126.0, 530.0, 849.0, 264.0, 615.0, 189.0]
-PROGRESS_BAR = re.compile(r"\[\d\d:\d\d")  # tqdm's "[00:01, 17.6it/s]"
-
-
-def own_lines(stderr: str) -> list[str]:
-    """What the command itself wrote to stderr: no PyBullet banner, no progress bars, no blanks."""
-    return [ln for ln in re.split(r"[\r\n]", stderr) if ln.strip() and not ln.startswith("pybullet build time")
-            and not PROGRESS_BAR.search(ln)]
-
-
-def cli(capfd, *argv) -> tuple[int, list[str]]:
-    """``waiter ARGV`` in this process: its exit code and its own stderr lines (fd 2, C code's too)."""
-    capfd.readouterr()
-    try:
-        code = waiter_cli.main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        code = exc.code
-    return code, own_lines(capfd.readouterr().err)
 
 
 def scenario_file(tmp_path, section: str, key: str, value) -> str:
@@ -48,13 +29,6 @@ def scenario_file(tmp_path, section: str, key: str, value) -> str:
     path = tmp_path / "bad.toml"
     path.write_text(tomli_w.dumps(raw))
     return str(path)
-
-
-def assert_one_line(code: int, lines: list[str], *fragments, exit_code: int = 2) -> None:
-    assert code == exit_code and len(lines) == 1, (code, lines)
-    assert "Traceback" not in lines[0]
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
 
 
 # --- item 5: the scenario loader ------------------------------------------------------------------
@@ -195,7 +169,7 @@ def test_wall_time_limit_ends_planning_with_exit_1(tmp_path, capfd):
 def test_a_plan_that_fails_while_its_figures_are_drawn_leaves_nothing(tmp_path, capfd, monkeypatch):
     """The figures are drawn alongside the level-tray check; when that check runs out of time, the
     figures of the motion that was never written are removed, and so is the folder."""
-    import planners.ocp as ocp
+    import planners.ocp.planning as ocp
 
     def out_of_time(*args, **kwargs):
         time.sleep(1.0)  # the figures are being drawn meanwhile

@@ -8,22 +8,8 @@ import tomllib
 import numpy as np
 
 from waiter_env.scenario import PAPER_SCENARIO
+from support import error_line, small_plan, waiter
 
-from test_trajectory import small_plan
-
-
-def waiter(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "waiter_cli", *map(str, args)], capture_output=True,
-                          text=True, **kw)
-
-
-def error_line(result) -> str:
-    """The CLI's own stderr, less PyBullet's build banner and progress bars."""
-    lines = [ln for ln in result.stderr.splitlines()
-             if ln.strip() and not ln.startswith("pybullet build time") and "it/s]" not in ln]
-    assert len(lines) == 1, result.stderr
-    assert "Traceback" not in result.stderr
-    return lines[0]
 
 
 def write_scenario(path, edit):

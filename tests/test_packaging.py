@@ -67,20 +67,21 @@ def test_plotting_modules_leave_the_backend_alone(tmp_path):
 import matplotlib
 matplotlib.use("svg")
 import numpy as np
-import planners.ocp_plots, waiter_env.run.plots, planners.bench, planners.rl
+import planners.ocp.plots, waiter_env.run.plots, planners.bench.report, planners.rl.training
 from planners.identification import verification
 assert matplotlib.get_backend() == "svg", "an import changed the backend"
 rows = [{{"method": m, "family": "paper", "success_rate": 1.0, "t_e_mean_s": 1.6, "max_slip_mm": 0.03,
           "energy_mean_nm2s": 1e5}} for m in ("planner", "naive")]
 out = __import__("pathlib").Path(r"{tmp_path}")
-planners.bench.plot_bench(rows, out / "bench.png")
-planners.rl.plot_curve(np.arange(30.0), np.sin(np.arange(30.0)), out / "c.png", "t")
+planners.bench.report.plot_bench(rows, out / "bench.png")
+planners.rl.training.plot_curve(np.arange(30.0), np.sin(np.arange(30.0)), out / "c.png", "t")
 assert matplotlib.get_backend() == "svg", "plotting changed the backend"
 """
     done = _python(code)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "bench.png").stat().st_size > 0 and (tmp_path / "c.png").stat().st_size > 0
-    for module in ("planners/ocp_plots.py", "waiter_env/run/plots.py", "planners/bench.py", "planners/rl.py"):
+    for module in ("planners/ocp/plots.py", "waiter_env/run/plots.py", "planners/bench/report.py",
+                   "planners/rl/training.py"):
         assert "matplotlib.use(" not in (ROOT / module).read_text(), module
 
 

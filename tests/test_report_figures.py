@@ -10,10 +10,9 @@ from hil.faults import parse_fault_specs
 from hil.plots import drive_states
 from hil.replay import ReplayError, replay_plan
 from hil.runner import HilConfig
-from test_hil_helpers import gentle_plan
-from test_report_plots import PNG, png_size
 from waiter_env.plant.simulation import Plant
 from waiter_env.run.gif import GifConfig, annotate, follow_camera, make_plan_gif
+from support import PNG, gentle_plan, png_size
 
 GIF_LIMIT_BYTES = 2_000_000
 
@@ -158,7 +157,7 @@ def test_report_embeds_the_light_plan_and_hil_plots(tmp_path):
 
 
 def test_plan_plots_label_their_axes_and_keep_legends_off_the_curves(scenario, model, gentle, tmp_path, monkeypatch):
-    import planners.ocp_plots as ocp_plots
+    import planners.ocp.plots as ocp_plots
 
     figures = _drawn_figures(monkeypatch, ocp_plots)
     ocp_plots.plot_plan(gentle, scenario, model, tmp_path)

@@ -1,31 +1,20 @@
 """What the methods do not know: [uncertainty]'s ranges are validated, the cups' truth in [truth]
 reaches the plant and the judges and nothing that decides a motion, and a malformed range or cup
 truth is one line and exit 2."""
-import copy
 import json
 
 import numpy as np
 import pybullet as pb
 import pytest
-from test_bad_input import PAPER_RAW, assert_one_line, cli
-from test_plant import hold_torque, tilted_pose
 
-import tomli_w
 from planners.ocp import OcpOptions, WaiterOcp, planning_model
 from waiter_env.env.waiter import WaiterEnv
 from waiter_env.plant.simulation import CUP_FOOT_RADIUS_M, Plant, PlantConfig, default_start
 from waiter_env.uncertainty import UncertaintySpec
+from support import assert_one_line, cli, edited, hold_torque, tilted_pose
 
 HIDDEN = {"mu": 0.27, "cup_mass_factor": 1.25, "com_height_factor": 1.15,
           "cup_offsets_m": [[0.008, 0.008], [0.008, -0.008], [-0.008, 0.008], [-0.008, -0.008]]}
-
-
-def edited(tmp_path, section: str, **values) -> str:
-    raw = copy.deepcopy(PAPER_RAW)
-    raw.setdefault(section, {}).update(values)
-    path = tmp_path / "edited.toml"
-    path.write_text(tomli_w.dumps(raw))
-    return str(path)
 
 
 def test_the_paper_scenario_states_what_is_uncertain(scenario):

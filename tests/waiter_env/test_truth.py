@@ -6,7 +6,6 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -15,8 +14,8 @@ import pytest
 from waiter_env.plant.simulation import Plant, PlantConfig, default_start
 from waiter_env.scenario import load_scenario
 from waiter_env.robot.truth import COM_SHIFT_M, FRICTION_FACTOR, MASS_DEVIATION, TruthSpec, true_robot_model
+from support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 # the modules that may read a scenario's truth: the plant, the truth itself, the scenario that
 # carries it, and the writers and judges of what a run simulated (never a planner or controller)
 MAY_READ_TRUTH = {"waiter_env/plant/simulation.py", "waiter_env/robot/truth.py", "waiter_env/scenario.py",
@@ -91,13 +90,14 @@ def test_no_method_reads_the_cups_truth():
     """Static guard: the cups' true world (``true_cups``, ``with_cup_truth``) is read by the
     plant, the scenario that carries it and the bench that builds the worlds and tells the oracle
     (the online re-planner, planners/mpc.py, among the rest, never)."""
-    allowed = {"waiter_env/scenario.py", "waiter_env/plant/simulation.py", "planners/bench.py"}
+    allowed = {"waiter_env/scenario.py", "waiter_env/plant/simulation.py", "planners/bench/config.py",
+               "planners/bench/episode.py"}
     assert modules_naming(r"true_cups\(|with_cup_truth\(", allowed) == []
 
 
 def test_plant_urdf_is_the_robot_the_plant_simulates(scenario, tmp_path):
     """plant.urdf loads in Pinocchio with the truth's masses and the payload, no cups, and is the
-    model ``true_robot_model`` judges with (tests/test_model.py holds it equal to PyBullet's)."""
+    model ``true_robot_model`` judges with (tests/waiter_env/test_model.py holds it equal to PyBullet's)."""
     path = scenario.write_plant_urdf(tmp_path)
     assert "<cup" not in path.read_text() and "cup0" not in path.read_text()
     truth_model = pin.buildModelFromUrdf(str(path))

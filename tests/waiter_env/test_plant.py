@@ -1,31 +1,10 @@
 """The plant's physics: cups slide at atan(mu), rest still on a level tray, and runs repeat exactly."""
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from waiter_env.errors import BackendError
 from waiter_env.plant.simulation import MeasurementNoise, Plant, PlantConfig, _matrix_from_quat, default_start
-
-
-def hold_torque(model, plant, q_ref, qd_ref=np.zeros(6), omega_rad_s=100.0):
-    """Inverse-dynamics feed-forward (gravity and friction) plus a critically damped joint PD.
-
-    The PD gains scale with each joint's inertia (explicit damping must satisfy
-    kd dt / M_ii < 2, and the wrist's M_ii is 1e-2 kg m^2). The friction feed-forward matters:
-    without it a slowly moving joint sticks until the PD error beats its Coulomb torque, and the
-    stick-slip that follows jolts the cups."""
-    import pinocchio as pin
-    q, qd = plant.q, plant.qd
-    m_ii = np.diag(pin.crba(model.model, model.data, q))
-    kp, kd = m_ii * omega_rad_s**2, 2.0 * m_ii * omega_rad_s
-    return model.inverse_dynamics(q_ref, qd_ref, np.zeros(6)) + kp * (q_ref - q) + kd * (qd_ref - qd)
-
-
-def tilted_pose(model, q_start, axis_E, angle_rad):
-    """The start pose with the tray turned by angle about axis_E (in E), the wrist centre fixed."""
-    R_level, _ = model.tray_pose(q_start)
-    R = R_level @ Rotation.from_rotvec(np.asarray(axis_E) / np.linalg.norm(axis_E) * angle_rad).as_matrix()
-    return np.concatenate([q_start[:3], model.wrist_angles(q_start[:3], R, near=q_start[3:])])
+from support import hold_torque, tilted_pose
 
 
 @pytest.mark.parametrize("axis_E,rotation", [([0.0, 1.0, 0.0], False), ([1.0, -1.0, 0.0], False),

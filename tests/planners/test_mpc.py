@@ -6,7 +6,7 @@ import pytest
 
 from planners.mpc import MpcConfig, MpcError, MpcPolicy
 from planners.ocp import OcpOptions, plan
-from planners.policies import PlannedTrajectoryPolicy
+from waiter_env.env.policies import PlannedTrajectoryPolicy
 from waiter_env.env.waiter import WaiterEnv
 
 

@@ -3,13 +3,8 @@ import numpy as np
 import pytest
 
 from waiter_env.errors import PlanFileError
-from waiter_env.trajectory import Trajectory, propagate, rest_to_rest_along_path, sample_chain
-
-
-def small_plan(scenario, model, n=20, t_e=3.0):
-    """Rest-to-rest motion along s from 0 to 0.3 with a smooth (bang-bang jerk) profile."""
-    return rest_to_rest_along_path(model, scenario.wrist_path(), t_e, 0.3, n, scenario.plant.dt_s,
-                                   {"t_e": t_e})
+from waiter_env.trajectory import Trajectory, propagate, sample_chain
+from support import small_plan
 
 
 def test_propagate_is_the_exact_integrator_chain():

@@ -2,16 +2,14 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from test_trajectory import small_plan
 from waiter_env.errors import PlanFileError
 from waiter_env.trajectory import Trajectory
+from support import ROOT, small_plan
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def cli(*args):

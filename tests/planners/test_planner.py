@@ -11,11 +11,6 @@ from waiter_env.trajectory import Trajectory
 FAMILIES = ("joint_velocity", "torque", "non_slip", "acceleration", "jerk")
 
 
-@pytest.fixture(scope="module")
-def paper_plan(scenario, model):
-    return plan(scenario, model, OcpOptions(progress=False))
-
-
 def test_paper_scenario_solves_within_limits(paper_plan):
     meta = paper_plan.meta
     assert meta["solver"]["status"] == "Solve_Succeeded" and meta["solver"]["success"]

@@ -1,7 +1,5 @@
 """WaiterEnv: API checks, determinism, termination, and the paper's plan played as a policy."""
 import os
-import sys
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -16,8 +14,6 @@ from waiter_env.plant.simulation import MeasurementNoise
 from waiter_env.env.protocols import Policy
 from waiter_env.trajectory import propagate
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_run import paper_plan  # noqa: E402  (the plan, solved once per session)
 
 
 @pytest.fixture(params=["jerk", "torque"])
@@ -187,14 +183,14 @@ def test_path_pieces_equal_the_spline(scenario, rng, n_points):
             assert np.allclose(a, b, rtol=0, atol=1e-12)
 
 
-def test_step_reference_equals_the_ik_at_every_sample(scenario, model):
+def test_step_reference_equals_the_ik_at_every_sample(scenario, model, paper_plan):
     """The Hermite reference of env_reference against joint_trajectory at all 25 inner samples,
     over every control step of the paper's plan (its fastest, most curved motion)."""
     from waiter_env.env.waiter import chain_matrices
     from waiter_env.env.reference import BlockReference
     from waiter_env.trajectory import joint_trajectory, sample_chain
 
-    plan = paper_plan()
+    plan = paper_plan
     path, dt, h = scenario.wrist_path(), scenario.plant.dt_s, 0.01
     inner = np.arange(25) * dt
     ref = BlockReference(model, path, inner, h)
@@ -234,11 +230,11 @@ def test_human_mode_without_display_is_refused(scenario):
         WaiterEnv(scenario, render_mode="human")
 
 
-def test_planned_trajectory_policy_succeeds_at_the_plans_t_e(scenario):
+def test_planned_trajectory_policy_succeeds_at_the_plans_t_e(scenario, paper_plan):
     """The paper's plan replayed by PlannedTrajectoryPolicy: success within one control step of t_e."""
-    from planners.policies import PlannedTrajectoryPolicy
+    from waiter_env.env.policies import PlannedTrajectoryPolicy
 
-    plan = paper_plan()
+    plan = paper_plan
     env = gym.make(waiter_env.ENV_ID)
     try:
         policy = PlannedTrajectoryPolicy(plan, env.unwrapped.control_dt_s)

@@ -1,7 +1,6 @@
 """The run, comparison and verification plots and the demo report that embeds them, on small
 synthetic data (no plant, no solver)."""
 import json
-import struct
 import subprocess
 import sys
 from argparse import Namespace
@@ -15,15 +14,9 @@ from waiter_env.run import cli as run_cli
 from waiter_env.atomic import write_json, write_npz
 from waiter_env.run.execute import RunTrace
 from waiter_env.run.plots import plot_compare_tracking_error, plot_slip, plot_torques, plot_tracking_error
+from support import PNG, png_size
 
 TAU_MAX = np.array([600.0, 700.0, 300.0, 40.0, 40.0, 20.0])
-
-
-def png_size(path: Path) -> tuple[int, int]:
-    """(width, height) in pixels from the PNG header; fails on anything but a PNG."""
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
-    return struct.unpack(">II", data[16:24])
 
 
 def synthetic_trace(error_scale: float = 1e-5, ff: bool = True, n: int = 400) -> RunTrace:
@@ -92,7 +85,6 @@ def test_verification_plot_writes_torques_and_residuals(tmp_path, rng):
     assert png_size(tmp_path / "identification_residuals.png") == (1320, 880)
 
 
-PNG = b"\x89PNG\r\n\x1a\n" + b"\0" * 16
 
 
 def test_report_embeds_every_png_in_report_order(tmp_path):

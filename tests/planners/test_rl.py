@@ -6,22 +6,20 @@ import os
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_cli_errors import error_line, waiter
 
 import waiter_env
-from planners.policies import PlannedTrajectoryPolicy
+from waiter_env.env.policies import PlannedTrajectoryPolicy
 from planners.rl import (ENV_IDS, SHIPPED_HYPERPARAMS, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY,
                          SHIPPED_SCRATCH_HYPERPARAMS, RLPolicy,
                          TrainConfig, TrainingError, build_model, config_from_hyperparams, evaluate, load_meta,
                          load_model, make_env, residual_policy, save_model, tensorboard_folder, train, vector_env)
-from planners.rl_residual import ResidualConfig, ResidualController, ResidualReference, WaiterResidualEnv
+from planners.rl.residual import ResidualConfig, ResidualController, ResidualReference, WaiterResidualEnv
+from support import ROOT, error_line, waiter
 
-ROOT = Path(__file__).resolve().parents[1]
 PAPER_ENV = "waiter_env:waiter_env/Waiter-v0"
 LEVEL = ResidualConfig(tilt_gain_rad=0.0, lambda_boost=0.0)  # the reference is TOPP-RA's motion
 TILTED = ResidualConfig(lambda_boost=0.0)  # TOPP-RA's timing with the reference tilt

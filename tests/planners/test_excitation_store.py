@@ -7,11 +7,12 @@ import logging
 import numpy as np
 import pytest
 
-from planners.identification import excitation_store as store
+from planners.identification.excitation import store
 from planners.identification.base_parameters import find_base_parameters
 from planners.identification.errors import IdentificationError
 from planners.identification.excitation import (ConditionObjective, ExcitationConfig, ExcitationLimits,
-                                                _Epigraph, optimize_excitation)
+                                                optimize_excitation)
+from planners.identification.excitation.optimize import _Epigraph
 from planners.identification.pipeline import IdentifyConfig
 
 PAPER = IdentifyConfig()

@@ -1,6 +1,6 @@
 """RL Baselines3 Zoo as it is, on the project's ids and shipped YAMLs (issue 31): ``rl_zoo3.train``
 finds the ids through ``--gym-packages waiter_env planners``, reads each YAML unedited and trains;
-``rl_zoo3.enjoy`` replays what it trained, and ``record_video`` (through ``planners.zoo``) films it;
+``rl_zoo3.enjoy`` replays what it trained, and ``record_video`` (through ``planners.rl.zoo``) films it;
 ``waiter train --hyperparams`` reads the same files."""
 import subprocess
 import sys
@@ -31,7 +31,7 @@ def test_rl_zoo3_trains_each_shipped_yaml_and_enjoy_replays_it(tmp_path, env_id,
               "-n", 60, "--no-render", "--device", "cpu", cwd=tmp_path)
     assert "Loading logs/ppo" in out
     if method == "residual":
-        zoo("planners.zoo", "record_video", "--algo", "ppo", "--env", env_id, "-f", "logs", "--exp-id", 1,
+        zoo("planners.rl.zoo", "record_video", "--algo", "ppo", "--env", env_id, "-f", "logs", "--exp-id", 1,
             "-n", 20, "-o", "videos", cwd=tmp_path)
         (video,) = (tmp_path / "videos").glob("*.mp4")
         assert video.stat().st_size > 1000

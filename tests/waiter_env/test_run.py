@@ -1,5 +1,4 @@
 """Executing plans in the plant: the paper's plan with FF + PD, nominal and identified FF, PD alone."""
-import functools
 import json
 import subprocess
 import sys
@@ -13,14 +12,8 @@ from waiter_env.control import FeedForward, feedforward_model
 from waiter_env.run.execute import execute_plan
 from waiter_env.scenario import load_scenario
 from waiter_env.trajectory import Trajectory
+from support import small_plan
 
-
-
-@functools.lru_cache(maxsize=1)
-def paper_plan() -> Trajectory:
-    """The time-optimal plan of the paper's scenario on the nominal model (~10 s), once per session."""
-    ocp = pytest.importorskip("planners.ocp")
-    return ocp.plan(load_scenario(), options=ocp.OcpOptions(progress=False))
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +93,6 @@ def test_the_cups_hold_only_by_the_friction_the_plan_counted_on(identified_plan,
 
 
 def small_plan_file(tmp_path, scenario, model):
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_trajectory import small_plan
     plan = small_plan(scenario, model, n=20, t_e=2.0)
     plan.meta["scenario"] = scenario.to_dict()
     plan.save(tmp_path / "plan.npz")

@@ -4,15 +4,14 @@ import json
 
 import numpy as np
 import pytest
-from test_bad_input import cli
-from test_uncertainty import edited
 
 import waiter_cli
 from planners.ocp import WaiterOcp
-from planners.robust import robust_cones
+from planners.ocp.robust import robust_cones
 from waiter_env.control import with_cup_payload
 from waiter_env.robot.model import stick_ratios
 from waiter_env.trajectory import Trajectory
+from support import cli, edited
 
 # the acceptance's world: mu 0.27 where 0.34 is believed, every cup 8 mm off in x and y
 HIDDEN = {"mu": 0.27, "cup_offsets_m": [[0.008, 0.008], [0.008, -0.008], [-0.008, 0.008], [-0.008, -0.008]]}

@@ -5,14 +5,15 @@ import json
 
 import numpy as np
 import pytest
-from test_cli_errors import error_line, waiter
 
 import planners.bench as bench
+import planners.bench.methods as bench_methods
 from planners.bench import (METHODS, BenchConfig, BenchError, Variant, draw_variants,
                             one_math_thread, oracle_scenario, run_bench, run_episode_spec, smooth_cruise,
                             variant_scenarios)
 from waiter_env.checks import SLIP_LIMIT_M
 from planners.toppra_baseline import LevelTrayPath, level_tray_trajectory
+from support import error_line, waiter
 
 
 @pytest.fixture(scope="module")
@@ -134,14 +135,14 @@ def test_an_episode_depends_on_its_method_draw_and_seed_alone(scenario):
     strip = lambda e: {k: v for k, v in vars(e).items() if k != "wall_s"}
     first = run_episode_spec(config, scenario, v1, "naive")
     run_episode_spec(config, scenario, v0, "naive")
-    bench._WORKER.clear()  # a fresh process's cache
+    bench_methods._WORKER.clear()  # a fresh process's cache
     assert strip(run_episode_spec(config, scenario, v1, "naive")) == strip(first)
 
 
 @pytest.fixture
 def compiles(tmp_path, monkeypatch):
     """The libraries each compile ran cc for, in an empty compile cache (tmp_path)."""
-    import planners.ocp_nlp as ocp_nlp
+    import planners.ocp.nlp as ocp_nlp
 
     monkeypatch.setenv("WAITER_CACHE_DIR", str(tmp_path))
     counts = []
@@ -178,14 +179,16 @@ def test_the_driver_compiles_what_every_local_worker_needs(scenario, compiles, t
 
 
 def test_one_math_thread_pins_and_restores_the_blas_threads():
-    import casadi  # noqa: F401 (their OpenBLAS builds loaded before counting)
+    import casadi  # noqa: F401 (their BLAS builds loaded before counting)
     import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_info
 
-    before = [get() for _, get in bench._openblas_libraries()]
+    blas = lambda: [(lib["filepath"], lib["num_threads"]) for lib in threadpool_info() if lib["user_api"] == "blas"]
+    before = blas()
     with one_math_thread():
-        libs = bench._openblas_libraries()
-        assert len(libs) == len(before) >= 2 and all(get() == 1 for _, get in libs)
-    assert [get() for _, get in bench._openblas_libraries()] == before
+        inside = blas()
+        assert len(inside) == len(before) >= 2 and all(n == 1 for _, n in inside)
+    assert blas() == before
 
 
 def test_uncertain_worlds_are_hidden_from_every_method_but_the_oracle(scenario):

@@ -5,8 +5,8 @@ import pytest
 
 from planners.identification.base_parameters import find_base_parameters
 from planners.ocp import OcpOptions, WaiterOcp
-from planners.ocp_nlp import compile_functions
-from planners.symbolic import SymbolicPath, SymbolicRobot, arm_joints, level_joint_motion
+from planners.ocp.nlp import compile_functions
+from waiter_env.robot.symbolic import SymbolicPath, SymbolicRobot, arm_joints, level_joint_motion
 
 
 def _random_states(model, rng, n):
@@ -181,7 +181,7 @@ def test_one_transcription_serves_every_cup_layout_and_payload(scenario, rng):
     """Cup points, payload and mu are parameters: an OCP for shifted, heavier cups reuses the
     nominal one's transcription, and its rows are the torques and cones of those cups' robot."""
     from planners.ocp import G_CONE_SCALE
-    from planners.ocp_nlp import TranscriptionCache
+    from planners.ocp.nlp import TranscriptionCache
     from waiter_env.control import with_cup_payload
 
     pos = np.asarray(scenario.cups.positions_m, float).copy()

@@ -32,7 +32,7 @@ def play(env, policy, seed=0, options=None):
 def naive_policy(scenario, env):
     """The bench's naive motion: level tray, smooth constant-speed cruise over NAIVE_T_S."""
     from planners.bench import smooth_cruise
-    from planners.policies import PlannedTrajectoryPolicy
+    from waiter_env.env.policies import PlannedTrajectoryPolicy
     from planners.toppra_baseline import LevelTrayPath, level_tray_trajectory
 
     model = scenario.robot_model()

@@ -10,21 +10,13 @@ import time
 from pathlib import Path
 
 import pytest
-from test_cli_errors import error_line, waiter
 
 pytest.importorskip("ray", reason="needs the [cluster] extra")
 
 from planners.bench import BenchConfig, run_bench  # noqa: E402
-from planners.cluster import (  # noqa: E402
-    ClusterConfig,
-    ClusterError,
-    _as_completed,
-    grid_configs,
-    parse_seeds,
-    ray_session,
-    summarize,
-    summary_markdown,
-)
+from planners.cluster.session import ClusterConfig, ClusterError, as_completed, ray_session  # noqa: E402
+from planners.cluster.training import grid_configs, parse_seeds, summarize, summary_markdown  # noqa: E402
+from support import error_line, waiter
 
 METHODS4 = ("planner", "toppra", "rl", "naive")  # 4 episodes: every method on one randomized draw
 BENCH_ARGS = ("--episodes", "1", "--families", "randomized", "--seed", "3")
@@ -142,17 +134,17 @@ def test_a_task_whose_worker_dies_runs_again_and_a_second_death_is_one_line(befo
     Path(markers[1]).touch()  # only the first task's worker dies, once
     with ray_session(ClusterConfig(num_cpus=2)) as ray:
         task = ray.remote(num_cpus=1, max_retries=0)(dies_first)
-        runs = sorted(_as_completed(ray, lambda i: task.remote(markers[i]), 2, str, ClusterConfig()))
+        runs = sorted(as_completed(ray, lambda i: task.remote(markers[i]), 2, str, ClusterConfig()))
         assert runs == [(0, markers[0], 1), (1, markers[1], 0)]  # (index, result, attempt)
         Path(markers[0]).unlink()
         with pytest.raises(ClusterError, match=r"^task 0: its worker died 1 time\(s\) \(WorkerCrashedError"):
-            list(_as_completed(ray, lambda i: task.remote(markers[0]), 1, lambda i: f"task {i}",
+            list(as_completed(ray, lambda i: task.remote(markers[0]), 1, lambda i: f"task {i}",
                                ClusterConfig(max_retries=0)))
     assert ray_processes() <= before
 
 
 def test_a_local_session_leaves_none_of_its_processes(before):
-    """Its autoscaler monitor is stopped before ray.shutdown (planners.cluster._stop_autoscaler_monitor):
+    """Its autoscaler monitor is stopped before ray.shutdown (planners.cluster.session._stop_autoscaler_monitor):
     the monitor, the other Python daemons, the raylet, the GCS and the workers all end with it."""
     earlier = set(descendants(os.getpid()))  # e.g. multiprocessing's forkserver of other tests
     with ray_session(ClusterConfig(num_cpus=2)) as ray:
@@ -168,7 +160,7 @@ def test_the_drivers_background_jobs_run_at_a_lower_priority():
     and the compiler they start at nice >= 10, the driver's own thread untouched."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from planners.cluster import BACKGROUND_NICE, _lower_priority
+    from planners.cluster.episodes import BACKGROUND_NICE, _lower_priority
 
     own = os.getpriority(os.PRIO_PROCESS, 0)
     child_nice = "cut -d' ' -f19 /proc/self/stat"
@@ -225,7 +217,7 @@ def test_a_grid_in_the_hyperparameter_yaml_gives_one_config_per_point(tmp_path):
     c = configs["learning_rate=0.0003,time_cost_per_s=2"]
     assert c.learning_rate == 3e-4 and c.residual.time_cost_per_s == 2.0 and c.total_steps == 2048
     assert c.n_envs == 1 and c.eval_episodes == 2 and c.method == "residual"
-    path.write_text("planners.rl_residual:WaiterResidual-v0:\n  gamma: {grid_search: [0.99, 2.0]}\n")
+    path.write_text("planners.rl.residual:WaiterResidual-v0:\n  gamma: {grid_search: [0.99, 2.0]}\n")
     with pytest.raises(Exception, match="gamma=2.*gamma must be in"):
         grid_configs(path)
 
@@ -270,7 +262,7 @@ def test_train_seeds_as_ray_tasks_write_each_run_and_the_summary(before, tmp_pat
 def test_a_grid_runs_as_tune_trials(tmp_path):
     pytest.importorskip("stable_baselines3")
     grid = tmp_path / "grid.yml"
-    grid.write_text("planners.rl_residual:WaiterResidual-v0:\n  n_timesteps: 256\n  n_envs: 1\n"
+    grid.write_text("planners.rl.residual:WaiterResidual-v0:\n  n_timesteps: 256\n  n_envs: 1\n"
                     "  learning_rate: {grid_search: [1.0e-4, 3.0e-4]}\n")
     out = tmp_path / "grid"
     res = waiter("train", "--seeds", "0", "--grid", grid, "--ray-cpus", "2", *TINY_TRAIN[4:], "--out", out)
