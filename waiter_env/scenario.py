@@ -90,6 +90,15 @@ class CupSpec:
         mu = self.mu if mu is None else mu
         return np.full(self.count, min(mu, self.tip_ratio) if tip else mu)
 
+    def stick_ratios(self, forces: np.ndarray, mu: float | None = None, tip: bool = True) -> np.ndarray:
+        """(..., n_cups) |f_t| / (c f_z) of the cups' specific forces (..., n_cups, 3) in E, with c the
+        cone coefficient that binds (``contact_coefficients``: min(mu, r / h_com), eq. 18 and the
+        tip-over cone; mu alone with ``tip=False``), inf where f_z <= 0. A cup neither slides nor
+        tips while its ratio is <= 1: the env's ratio, the residual's and the planner's check."""
+        from .robot.model import stick_ratios
+
+        return stick_ratios(forces, self.contact_coefficients(mu, tip))
+
     def binding(self, mu: float | None = None) -> list[str]:
         """Per cup, which constraint binds first: "slip" (mu) or "tip" (r / h_com)."""
         mu = self.mu if mu is None else mu

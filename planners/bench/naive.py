@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from waiter_env.robot.model import stick_ratios
 from waiter_env.scenario import Scenario
 
 from .config import BenchConfig, BenchError
@@ -47,7 +46,7 @@ def naive_duration(scenario: Scenario, model, level_path, config: BenchConfig, s
         t = np.linspace(0.0, T, 801)
         q, qd, qdd = level_path.joint_motion(*smooth_cruise(T)(t))
         f = np.array([model.cup_specific_forces(*k) for k in zip(q, qd, qdd)])
-        stick = float(stick_ratios(f, mu_low).max())
+        stick = float(scenario.cups.stick_ratios(f, mu_low).max())
         qd_ratio = float((np.abs(qd) / np.asarray(lim.qd_max_rad_s)).max())
         tau = model.inverse_dynamics(q, qd, qdd)
         tau_ratio = float((np.abs(tau) / np.asarray(lim.tau_max_nm)).max())

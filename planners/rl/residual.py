@@ -282,8 +282,7 @@ class ResidualController:
         obs = np.asarray(obs, float)
         x = chain_state(obs)
         f = self.ref.model.cup_specific_forces(*self._commanded_joints(x))
-        ft = np.hypot(f[:, 0], f[:, 1])
-        stick = float(np.max(ft / (self.ref.mu * np.maximum(f[:, 2], 1e-6))))
+        stick = float(np.max(self.ref.known.cups.stick_ratios(f, self.ref.mu)))
         offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
         slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
         fm = f.mean(axis=0) / G

@@ -37,8 +37,9 @@ truncates itself after ``EnvConfig.max_episode_s`` (10 s) whatever ``control_dt_
 (``max_episode_steps`` steps); ``step`` after the episode ended raises ``ResetNeededError``.
 
 Info: ``cup_slip_m`` (n_cups,), ``constraint_ratios`` (dict: qd (6,) and tau (6,) maxima over the
-step, stick (n_cups,) = |f_t| / (mu f_n) of eq. (18) at the step's end, acc (4,) and jerk (4,)
-of p against their limits), ``is_success`` (s = 1 at rest, slip within 1 mm, and a legal motion),
+step, stick (n_cups,) = |f_t| / (c f_n) at the step's end with c = min(mu, r / h_com) (eq. 18 and
+the tip-over cone, ``CupSpec.stick_ratios``), acc (4,) and jerk (4,) of p against their limits),
+``is_success`` (s = 1 at rest, slip within 1 mm, and a legal motion),
 ``failure`` (None or the reason), ``episode_max_ratios`` (qd, tau, stick: their maxima since
 reset against the full limits), ``limits_ok`` (no joint velocity above its limit and no torque
 cut at its limit since reset, ``checks.motion_within_limits``), ``friction_overrun`` (the stick
@@ -66,7 +67,6 @@ from ..control import FEEDFORWARD_KINDS, CascadedPDGains, FeedForward, feedforwa
 from ..errors import UnreachableError, WaiterError
 from ..plant.backend import display_available
 from ..plant.simulation import default_start
-from ..robot.model import stick_ratios
 from ..robot.wrist_ik import wrist_position
 from ..scenario import Scenario, load_scenario
 from ..trajectory import propagate
@@ -284,6 +284,7 @@ class WaiterEnv(gym.Env):
         if hasattr(self.backend, "set_world"):
             self.backend.set_world(known, world.truth_seed, self.scenario.cups.mass_kg * world.mass_factor)
         self.mu = float(known.cups.mu)
+        self._known_cups = known.cups
         self.cups_start_E = np.array(known.cups.positions_m, float)
         models = [self.model] + ([self._ff_base] if self._ff_base not in (None, self.model) else [])
         for m in models:
@@ -435,7 +436,7 @@ class WaiterEnv(gym.Env):
         ratios["qd"] = np.abs(block.qd).max(axis=0) / self.qd_max_rad_s
         ratios["tau"] = np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm
         f = self.model.cup_specific_forces(q, qd, qdd)
-        ratios["stick"] = np.minimum(stick_ratios(f, self.mu), STICK_RATIO_CAP)
+        ratios["stick"] = np.minimum(self._known_cups.stick_ratios(f, self.mu), STICK_RATIO_CAP)
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups
