@@ -205,6 +205,7 @@ class Plant:
         floor = c.createCollisionShape(pb.GEOM_PLANE)
         self.floor_id = c.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])
         self.robot_id = self._load_robot()
+        self._indices = self._read_indices()
         self.joints = list(range(6))
         self.tray_link = self._link_index("tray")
         self.cups = self._find_cups() if self.config.with_cups else CupBodies()
@@ -240,16 +241,16 @@ class Plant:
     def _set_link_dynamics(self) -> None:
         """No hidden damping anywhere; mu on the cups and 1.0 elsewhere (PyBullet multiplies the
         two bodies' coefficients); collision groups (``COLLIDES_WITH``); no sleeping."""
-        c = self.client
-        for link in range(-1, c.getNumJoints(self.robot_id)):
+        robot, cid = self.robot_id, self._cid  # pb's functions with the client id: no BulletClient lookups
+        for link in range(-1, len(self._indices["joint"])):
             is_cup = link in self.cups.links
-            c.changeDynamics(self.robot_id, link, linearDamping=0.0, angularDamping=0.0,
-                             jointDamping=0.0, lateralFriction=self.true_cups.mu if is_cup else 1.0,
-                             spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
+            pb.changeDynamics(robot, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                              lateralFriction=self.true_cups.mu if is_cup else 1.0, spinningFriction=0.0,
+                              rollingFriction=0.0, restitution=0.0, physicsClientId=cid)
             if link >= 0:
                 group = CUP if is_cup else TRAY if link == self.tray_link else ARM
-                c.setCollisionFilterGroupMask(self.robot_id, link, group, COLLIDES_WITH[group])
-        c.changeDynamics(self.robot_id, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING)
+                pb.setCollisionFilterGroupMask(robot, link, group, COLLIDES_WITH[group], physicsClientId=cid)
+        pb.changeDynamics(robot, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
 
     def _free_cup_joints(self) -> None:
         """Switch off PyBullet's default motors on the cups' joints (the spherical joints' hold
@@ -263,23 +264,32 @@ class Plant:
                                            positionGain=0.0, velocityGain=0.0, force=[0.0, 0.0, 0.0])
 
     def _check_friction_set(self) -> None:
-        for link in range(-1, self.client.getNumJoints(self.robot_id)):
+        for link in range(-1, len(self._indices["joint"])):
             want = self.true_cups.mu if link in self.cups.links else 1.0
-            info = self.client.getDynamicsInfo(self.robot_id, link)
+            info = pb.getDynamicsInfo(self.robot_id, link, physicsClientId=self._cid)
             if info[1] != want:
                 raise RuntimeError(f"PyBullet kept lateral friction {info[1]} on link {link}, not {want}")
 
+    def _read_indices(self) -> dict[str, dict[str, int]]:
+        """{"joint": {name: index}, "link": {name: index}} of the loaded robot, read once per load."""
+        out: dict[str, dict[str, int]] = {"joint": {}, "link": {}}
+        for j in range(pb.getNumJoints(self.robot_id, physicsClientId=self._cid)):
+            info = pb.getJointInfo(self.robot_id, j, physicsClientId=self._cid)
+            out["joint"][info[1].decode()] = j
+            out["link"][info[12].decode()] = j
+        return out
+
     def _link_index(self, name: str) -> int:
-        return self._info_index(12, name, "link")
+        return self._info_index("link", name)
 
     def _joint_index(self, name: str) -> int:
-        return self._info_index(1, name, "joint")
+        return self._info_index("joint", name)
 
-    def _info_index(self, field: int, name: str, kind: str) -> int:
-        for j in range(self.client.getNumJoints(self.robot_id)):
-            if self.client.getJointInfo(self.robot_id, j)[field].decode() == name:
-                return j
-        raise ValueError(f"the URDF has no {kind} {name!r}")
+    def _info_index(self, kind: str, name: str) -> int:
+        try:
+            return self._indices[kind][name]
+        except KeyError:
+            raise ValueError(f"the URDF has no {kind} {name!r}") from None
 
     # --- state --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, q0=None) -> None:
