@@ -30,7 +30,7 @@ from .. import cia402
 from ..units import EDS_PATH, EMCY_NO_ERROR, EMCY_PARAMETER, ERR_REG_GENERIC, POSITION_UNIT_RAD
 from . import profiles
 from .dictionary import SYNC_COB_ID, DriveDictionary, DriveParams
-from .interpolation import Interpolation, _Knot
+from .interpolation import Interpolation, Knot
 from .node import NMT_RESET_COMMUNICATION, NMT_RESET_NODE, DriveNode
 from .reactions import FaultReactions
 
@@ -120,9 +120,9 @@ class DriveEmulator(DriveDictionary, Interpolation, FaultReactions):
         self._rx: dict[int, int] = {}
         self._fresh_objs: set[int] = set()
         self._cyclic_objs: set[int] = set()
-        self._k0, self._k1 = _Knot(q0_rad), _Knot(q0_rad)
+        self._k0, self._k1 = Knot(q0_rad), Knot(q0_rad)
         self._table = None
-        self._pending: _Knot | None = None  # a knot that came early, waiting for its segment
+        self._pending: Knot | None = None  # a knot that came early, waiting for its segment
         self._phase_steps = 0
         self._steps_per_cycle = 5
         self._missed_in_row = 0
@@ -256,7 +256,7 @@ class DriveEmulator(DriveDictionary, Interpolation, FaultReactions):
             limit = self.pd.limit
             held = holding.integral_nm + self._hold_tau_nm + holding.kv * holding.kp * (self._brake_rad - self.q_rad)
             self.pd.integral_nm = min(max(held - tau0, -limit), limit)
-        self._k1 = _Knot(self.q_rad, 0.0, tau0)
+        self._k1 = Knot(self.q_rad, 0.0, tau0)
         self._k0 = self._k1
         self._pending = None
         self._table = None
@@ -286,7 +286,7 @@ class DriveEmulator(DriveDictionary, Interpolation, FaultReactions):
         if mode in profiles.PROFILE_MODES:
             self.profile.start(mode, pos, vel, self.sm.last_controlword)
             return
-        self._k1 = self._k0 = _Knot(pos, vel, self._hold_tau_nm)  # continues at vel until the next knot
+        self._k1 = self._k0 = Knot(pos, vel, self._hold_tau_nm)  # continues at vel until the next knot
         self._pending, self._table, self._phase_steps = None, None, self._steps_per_cycle
         self._fresh_objs, self._missed_in_row, self._since_sync_steps = set(), 0, 0
 

@@ -26,7 +26,9 @@ EARLY_SYNC_FRACTION = 0.25  # a SYNC sooner than this part of 0x1006 after the l
 
 
 @dataclass
-class _Knot:
+class Knot:
+    """An interpolation knot: the demand (position, velocity, torque offset) at a SYNC."""
+
     pos_rad: float = 0.0
     vel_rad_s: float = 0.0
     tau_nm: float = 0.0
@@ -106,7 +108,7 @@ class Interpolation:
             self._target_vel = rx[0x60FF] * VELOCITY_UNIT_RAD_S
         if 0x6071 in fresh:
             self._target_tau = rx[0x6071] * 1e-3 * rated
-        knot = _Knot(pos, vel, tau)
+        knot = Knot(pos, vel, tau)
         n = self._steps_per_cycle
         if self._pending is not None:  # early again: the waiting knot starts now, this one waits
             self._start_segment(self._pending, resync=True)
@@ -140,11 +142,11 @@ class Interpolation:
         self._phase_steps = i + 1
         return self._demand_at(i)
 
-    def _start_segment(self, knot: _Knot, resync: bool) -> None:
+    def _start_segment(self, knot: Knot, resync: bool) -> None:
         """The next interpolation segment, towards ``knot``, from the last knot or (``resync``)
         from the demand at this moment."""
         if resync:
-            self._k0 = _Knot(*self._demand_at(self._phase_steps))
+            self._k0 = Knot(*self._demand_at(self._phase_steps))
             self.counters.resyncs += 1
         else:
             self._k0 = self._k1
