@@ -9,16 +9,20 @@ from waiter_env.options import add_scenario_option
 from ..cluster.cli import add_ray_arguments
 
 
+DESCRIPTION = """\
+Run the time-optimal plan (nominal, robust over [uncertainty], the oracle told the true cups, and
+mpc re-planning online from what it measures), the TOPP-RA level-tray baseline, the RL policies and
+a slow level-tray motion on the same worlds. Families: paper (the paper's scenario); randomized (mu
++-15 % and cup positions +-10 mm that the planners are told, a random true robot, cup mass +-10 %);
+uncertain (the cups' mu, mass, positions and fill drawn from the scenario's [uncertainty] and
+hidden from every method but the oracle, a random true robot). Writes bench.csv, bench.md,
+bench.json and bench.png to --out."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "bench", help="planner (nominal, robust, oracle) vs. TOPP-RA level tray vs. RL vs. a slow naive motion",
-        description="Run the time-optimal plan (nominal, robust over [uncertainty], and the oracle told the true "
-                    "cups), the TOPP-RA level-tray baseline, the RL policies and a slow level-tray motion on the "
-                    "same worlds. Families: paper (the paper's scenario); randomized (mu +-15 % and cup positions "
-                    "+-10 mm that the planners are told, a random true robot, cup mass +-10 %); uncertain (the "
-                    "cups' mu, mass, positions and fill drawn from the scenario's [uncertainty] and hidden from "
-                    "every method but the oracle, a random true robot). Writes bench.csv, bench.md, bench.json "
-                    "and bench.png to --out.",
+        "bench", help="planner (nominal, robust, oracle, mpc) vs. TOPP-RA level tray vs. RL vs. a slow naive motion",
+        description=DESCRIPTION,
         epilog="example: waiter bench --out logs/bench --episodes 20")
     p.add_argument("--out", type=Path, default=Path("logs/bench"), help="output folder (default logs/bench)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per method and scenario family (default 20)")

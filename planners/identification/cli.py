@@ -20,12 +20,16 @@ DEFAULT_TAU_NOISE = 0.002  # waiter_env.plant.simulation.MeasurementNoise's defa
 DEFAULT_CUTOFF_HZ = 15.0   # MeasurementConfig's default
 
 
+DESCRIPTION = """\
+Find the base parameters, optimize a Fourier excitation (min cond of the weighted information
+matrix), measure it on the PyBullet plant, fit by weighted least squares and verify on a second
+trajectory."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "identify", help="identify the dynamic parameters on the plant (paper Sect. 2.1)",
-        description="Find the base parameters, optimize a Fourier excitation (min cond of the "
-                    "weighted information matrix), measure it on the PyBullet plant, fit by "
-                    "weighted least squares and verify on a second trajectory.",
+        description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="The optimized excitation of the paper's scenario ships with the package and is loaded\n"
                "when everything it depends on matches (its key); otherwise it is optimized (minutes).\n\n"

@@ -10,16 +10,19 @@ from waiter_env.options import add_scenario_option
 from ..cluster.cli import add_ray_arguments
 
 
+DESCRIPTION = """\
+Train stable-baselines3 PPO on WaiterEnv: residual RL on the TOPP-RA level-tray motion (--method
+residual, the default: the agent learns the tray tilt and the timing) or from scratch on the env's
+jerk action (--method scratch, PPO or SAC). SubprocVecEnv workers (forkserver), seeded; SB3's
+Monitor, EvalCallback and CheckpointCallback; writes the policy zip and its JSON sidecar,
+best_model.zip, checkpoints, curve.png and train.json to --out, all atomically. --hyperparams reads
+an RL Baselines3 Zoo YAML; --steps, --envs, --seed given on the command line override it."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", help="train the residual (default) or from-scratch RL policy on WaiterEnv",
-        description="Train stable-baselines3 PPO on WaiterEnv: residual RL on the TOPP-RA level-tray "
-                    "motion (--method residual, the default: the agent learns the tray tilt and the timing) "
-                    "or from scratch on the env's jerk action (--method scratch, PPO or SAC). SubprocVecEnv "
-                    "workers (forkserver), seeded; SB3's Monitor, EvalCallback and CheckpointCallback; writes "
-                    "the policy zip and its JSON sidecar, best_model.zip, checkpoints, curve.png and "
-                    "train.json to --out, all atomically. --hyperparams reads an RL Baselines3 Zoo YAML; "
-                    "--steps, --envs, --seed given on the command line override it.",
+        description=DESCRIPTION,
         epilog="example (the shipped residual policy): waiter train --hyperparams "
                "planners/assets/residual_ppo.yml --seed 0 --out logs/train_residual")
     p.add_argument("--method", choices=("residual", "scratch"), default=None,
