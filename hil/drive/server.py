@@ -2,7 +2,7 @@
 user's own on any python-can bus, paced to wall-clock time.
 
 The station is what ``hil replay`` builds minus the master: the PyBullet plant (arm, tray, cups)
-and six ``hil.drive.emulator.DriveEmulator`` on one ``Link``. The drives come up commissioned for their
+and six ``emulator.DriveEmulator`` on one ``Link``. The drives come up commissioned for their
 axes from the scenario, as a real drive ships tuned to its motor (``commission``): gains and
 inertia (0x2010-0x2014), rated and maximum torque (0x6076, 0x6072), position limits (0x607D) and
 the joint's velocity limit as the maximum profile velocity (0x607F),
