@@ -8,7 +8,7 @@ more than half a unit of the text's last quoted digit (487.5 % against "471 %"; 
 "0.95" is not). Timings are printed beside the others and never compared.
 
 Three tiers of measurements:
-- ``--quick`` (some 40 s): the bus loads (``waiter hil busload``) and the plan ratios, t_e and tilts
+- ``--quick`` (some 30 s): the bus loads (``waiter hil busload``) and the plan ratios, t_e and tilts
   at the four jerk weights of the k table (``waiter plan --k-jerk K``, nominal model);
 - default (some 3 min), besides: the demo (``waiter demo``: identification, tracking errors, the HIL
   replay, slip), ``waiter hil replay PLAN`` as it comes on a nominal and an identified plan, the
@@ -77,6 +77,10 @@ class Quote:
     row: str | None = None
     column: str | None = None
     timing: bool = False
+
+    def __post_init__(self):
+        if (self.anchor is None) == (self.row is None) or (self.row is None) != (self.column is None):
+            raise ValueError(f"{self.what!r}: give an anchor, or a row and a column")
 
 
 @dataclass(frozen=True)
@@ -570,6 +574,9 @@ def main(argv: list[str] | None = None) -> int:
     except FigureError as e:
         print(f"readme_figures: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("readme_figures: interrupted", file=sys.stderr)
+        return 130
 
 
 def run(args) -> int:
@@ -631,8 +638,8 @@ def run(args) -> int:
         print(f"readme_figures: stale: {line}", file=sys.stderr)
     for line in unmeasured:
         print(f"readme_figures: {line}", file=sys.stderr)
-    print(f"{len(chosen)} figures checked, {len(stale)} stale, {len(unmeasured)} unmeasured, {skipped} left to "
-          f"{'the default run and ' if args.quick else ''}--full or --bench; {time.perf_counter() - t0:.0f} s")
+    print(f"{len(chosen)} figures checked, {len(stale)} stale, {len(unmeasured)} unmeasured, {skipped} not measured "
+          f"in this mode (see --full, --bench, --only); {time.perf_counter() - t0:.0f} s")
     print(json.dumps({"tier": TIERS[level], "checked": len(chosen), "stale": len(stale),
                       "unmeasured": len(unmeasured), "skipped": skipped,
                       "source_s": {k: round(v, 2) for k, v in source_s.items()}, "figures": records}))
