@@ -440,8 +440,15 @@ def _quotes() -> list[Quote]:
                     column="max slip"),
               Quote(f"mpc n={n} {world}: re-plan p50 (ms)", R, "mpc", lambda d, ep=ep: 1e3 * ep(d)["solve_p50_s"],
                     row=row, column="re-plan p50", timing=True)]
-    q.append(Quote("open-loop plan t_e in the env", R, "mpc", lambda d: d["nominal"]["open_loop"]["t_e_s"],
-                   anchor=r"\| t_e / open loop's {v} \|"))
+    q += [Quote("open-loop plan t_e in the env", R, "mpc", lambda d: d["nominal"]["open_loop"]["t_e_s"],
+                anchor=r"\| t_e / open loop's {v} \|"),
+          Quote("mpc on the nominal world, slower than open loop (%)", R, "mpc",
+                lambda d: pct(d["nominal"]["n=30"]["t_e_s"] / d["nominal"]["open_loop"]["t_e_s"] - 1),
+                anchor=r"nominal world it is {v} % slower"),
+          Quote("mpc on the nominal world, t_e", R, "mpc", lambda d: d["nominal"]["n=30"]["t_e_s"],
+                anchor=r"open-loop plan \({v} against"),
+          Quote("open-loop plan t_e, text", R, "mpc", lambda d: d["nominal"]["open_loop"]["t_e_s"],
+                anchor=r"open-loop plan \([\d.]+ against {v} s")]
     # the uncertain benches (40 worlds each)
     def col(method: str, key: str, scale: float = 1.0) -> Callable[[dict], float]:
         def pick(d: dict) -> float:
@@ -463,6 +470,18 @@ def _quotes() -> list[Quote]:
                     column="mean t_e / oracle"),
               Quote(f"uncertain seed 0, {method}: max slip (mm)", R, "uncertain_0", col(method, "max_slip_mm"), row=row,
                     column="max slip")]
+    q += [Quote("robustness's cost in t_e against the oracle (%)", R, "uncertain_0",
+                lambda d: pct(over_oracle("planner-robust")(d) - 1), anchor=r"Robustness costs {v} % of t_e"),
+          Quote("worlds the nominal plan loses (%)", R, "uncertain_0", lambda d: pct(1 - d["planner"]["success_rate"]),
+                anchor=r"buys the {v} % of worlds"),
+          Quote("worlds on which TOPP-RA slides a cup (%)", R, "uncertain_0",
+                lambda d: pct(1 - d["toppra"]["success_rate"]), anchor=r"slides cups on {v} % of the worlds"),
+          Quote("mpc re-plans, seed 0", R, "uncertain_mpc_0", col("mpc", "replans"), anchor=r"\({v} and \d+ re-plans"),
+          Quote("mpc re-plans, seed 2", R, "uncertain_mpc_2", col("mpc", "replans"), anchor=r"\(\d+ and {v} re-plans"),
+          Quote("mpc re-plans cut short, seed 0", R, "uncertain_mpc_0", col("mpc", "replans_unfinished"),
+                anchor=r"none failed; {v} and \d+ cut short"),
+          Quote("mpc re-plans cut short, seed 2", R, "uncertain_mpc_2", col("mpc", "replans_unfinished"),
+                anchor=r"none failed; \d+ and {v} cut short")]
     for seed in ("2", "0"):
         for method in ("planner", "planner-robust", "mpc", "oracle"):
             row = rf"^\| {seed} \| (\*\*)?`{re.escape(method)}`"

@@ -46,13 +46,15 @@ def test_precision_is_the_quoted_digits(figures):
     assert figures.half_unit("471") == 0.5
     assert figures.half_unit("0.95") == pytest.approx(0.005)
     assert figures.half_unit("3.3e-3") == pytest.approx(0.5e-4)
-    quote = figures.Quote("x", "README.md", "busload_4", lambda d: d)
+    quote = figures.Quote("x", "README.md", "busload_4", lambda d: d, anchor="{v}")
     assert figures.compare(figures.Located(quote, 1, "471"), 487.5) == "STALE"
     assert figures.compare(figures.Located(quote, 1, "98"), 97.5) == "ok"
     assert figures.compare(figures.Located(quote, 1, "0.95"), 0.9473) == "ok"
     assert figures.compare(figures.Located(quote, 1, "3.3e-3"), 9.15e-5) == "STALE"
-    timing = figures.Quote("t", "README.md", "demo", lambda d: d, timing=True)
+    timing = figures.Quote("t", "README.md", "demo", lambda d: d, anchor="{v}", timing=True)
     assert figures.compare(figures.Located(timing, 1, "48"), 18.0) == "timing"
+    with pytest.raises(ValueError):
+        figures.Quote("neither", "README.md", "demo", lambda d: d)
 
 
 def test_bad_input_is_one_line(tmp_path):
