@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from waiter_env.env.policies import chain_state, deadbeat_gain
 from waiter_env.env.waiter import obs_layout
 from waiter_env.errors import WaiterError
 from waiter_env.scenario import Scenario
@@ -36,7 +37,6 @@ from waiter_env.trajectory import joint_trajectory, propagate, sample_chain
 
 from .ocp import OcpOptions, WaiterOcp, planning_model
 from .ocp.nlp import TranscriptionCache
-from waiter_env.env.policies import chain_state, deadbeat_gain
 from .toppra_baseline import BaselineError, plan_level_tray
 
 

@@ -10,9 +10,9 @@ from tqdm import tqdm
 from .atomic import check_output_folder, write_json
 from .console import json_line
 from .control import DEFAULT_BANDWIDTH_RAD_S, FEEDFORWARD_KINDS
+from .errors import ScenarioError
 from .options import (add_plan_world_options, add_scenario_option, add_truth_option,  # noqa: F401 (shared)
                       plan_worlds, register_modules, with_truth_seed)
-from .errors import ScenarioError
 from .scenario import PAPER_SCENARIO, load_scenario
 
 HOLD_MAX_S = 3600.0

@@ -8,7 +8,6 @@ from waiter_env.options import add_scenario_option
 
 from ..cluster.cli import add_ray_arguments
 
-
 DESCRIPTION = """\
 Run the time-optimal plan (nominal, robust over [uncertainty], the oracle told the true cups, and
 mpc re-planning online from what it measures), the TOPP-RA level-tray baseline, the RL policies and

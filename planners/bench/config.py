@@ -66,7 +66,6 @@ class BenchConfig:
         load_scenario(self.scenario)
 
 
-# --- scenarios -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Variant:
     """One scenario draw: factors and shifts applied to the nominal scenario (1 / 0: none).

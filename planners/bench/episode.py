@@ -20,7 +20,6 @@ from .config import BenchConfig, Variant, controller_model, oracle_scenario, var
 from .methods import worker_methods
 
 
-# --- episodes ------------------------------------------------------------------------------
 class EnergyMeter:
     """Wraps a backend (``waiter_env.env.protocols.Backend``): integrates sum_j tau_j^2 dt over every
     block it runs and keeps, on the 400 us grid, the joints' lowest and highest positions and their

@@ -88,6 +88,7 @@ class Methods:
         """(policy, reset options), or a WaiterError if the method has no motion for ``known``;
         ``oracle``: what the oracle is told (``oracle_scenario``; default ``known``)."""
         from waiter_env.env.policies import PlannedTrajectoryPolicy
+
         from ..rl import RLPolicy
 
         if method == "rl":

@@ -9,7 +9,6 @@ from waiter_env.scenario import Scenario
 from .config import BenchConfig, BenchError
 
 
-# --- trajectories for the level-tray methods ----------------------------------------------
 def smooth_cruise(T: float, ramp_fraction: float = 0.25):
     """s(t) on [0, T]: constant speed with jerk-continuous ramps (acceleration 1 - cos) of
     ramp_fraction * T at both ends, from rest at s = 0 to rest at s = 1."""

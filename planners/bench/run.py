@@ -18,7 +18,6 @@ from .methods import Methods, naive_for, worker_methods
 from .report import aggregate, markdown, write_report
 
 
-# --- the whole benchmark -------------------------------------------------------------------
 @dataclass
 class BenchReport:
     episodes: list

@@ -1,11 +1,8 @@
 """The command line's side: ``--ray`` and ``--ray-cpus``, ``waiter train --seeds``, retries."""
 from __future__ import annotations
 
-import sys
-
-
-
 import argparse
+import sys
 
 from .session import ClusterConfig, ClusterError, check_reachable, require_ray
 from .training import grid_configs, parse_seeds, summary_markdown, train_seeds

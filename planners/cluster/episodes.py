@@ -17,9 +17,6 @@ from waiter_env.atomic import atomic_path
 
 from .session import ClusterConfig, as_completed, peak_rss_mb, ray_session
 
-
-
-# --- bench -----------------------------------------------------------------------------------
 POLICY_FIELDS = ("policy", "residual_policy")  # BenchConfig's policy files, sent to the workers
 
 

@@ -8,10 +8,7 @@ import socket
 from dataclasses import dataclass
 from pathlib import Path
 
-
 from waiter_env.errors import MissingExtraError, WaiterError
-
-
 
 EXTRA = "cluster"
 # keep a local Ray light: no usage reports, no dashboard (ray_session), a small object store

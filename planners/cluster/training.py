@@ -15,8 +15,6 @@ from waiter_env.errors import WaiterError
 from .session import ClusterConfig, ClusterError, as_completed, peak_rss_mb, ray_session
 
 
-
-# --- training --------------------------------------------------------------------------------
 def parse_seeds(text: str) -> tuple[int, ...]:
     """"0,1,2" -> (0, 1, 2); one line naming the bad input otherwise."""
     try:

@@ -13,8 +13,8 @@ from waiter_env.scenario import Scenario
 
 from .base_parameters import BaseParameters, find_base_parameters
 from .clearance import Clearance
-from .estimation import Estimate, weighted_least_squares
 from .constraints import ExcitationLimits
+from .estimation import Estimate, weighted_least_squares
 from .excitation.config import ExcitationConfig
 from .excitation.optimize import ExcitationResult, seeded_start
 from .excitation.store import excitation_for

@@ -9,7 +9,6 @@ from waiter_env.options import add_scenario_option
 
 from ..cluster.cli import add_ray_arguments
 
-
 DESCRIPTION = """\
 Train stable-baselines3 PPO on WaiterEnv: residual RL on the TOPP-RA level-tray motion (--method
 residual, the default: the agent learns the tray tilt and the timing) or from scratch on the env's

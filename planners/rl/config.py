@@ -155,7 +155,6 @@ class TrainResult:
     files: dict = field(default_factory=dict)
 
 
-# --- hyperparameters (RL Baselines3 Zoo's YAML) ---------------------------------------------
 YAML_KEYS = {"n_timesteps": "total_steps", "n_envs": "n_envs", "n_steps": "n_steps", "batch_size": "batch_size",
              "n_epochs": "n_epochs", "gamma": "gamma", "gae_lambda": "gae_lambda", "learning_rate": "learning_rate",
              "ent_coef": "ent_coef", "clip_range": "clip_range", "seed": "seed", "algo": "algo"}

@@ -14,7 +14,6 @@ from waiter_env.scenario import PAPER_SCENARIO
 from .config import ENV_IDS, EPISODE_S, TrainConfig
 
 
-# --- observations of the scratch method ----------------------------------------------------
 def observation_scale(env: WaiterEnv) -> np.ndarray:
     """Fixed divisors (obs_dim,) that bring WaiterEnv's observation to order one.
 

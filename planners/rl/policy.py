@@ -14,7 +14,6 @@ from .residual import ResidualConfig
 from .training import sidecar_path
 
 
-# --- trained policies ----------------------------------------------------------------------
 def load_meta(path: str | Path) -> dict:
     """The policy's sidecar (``NAME.json`` beside ``NAME.zip``): algo, method, and the residual config."""
     side = sidecar_path(Path(path))

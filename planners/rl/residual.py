@@ -59,11 +59,11 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import expm
 
+from waiter_env.env.policies import chain_state, deadbeat_gain
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
 from .. import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
-from waiter_env.env.policies import chain_state, deadbeat_gain
 
 OBS_SIZE = 26
 G = 9.81

@@ -20,7 +20,6 @@ from .config import TrainConfig, TrainingError, TrainResult, require_rl
 from .envs import eval_env, vector_env
 
 
-# --- training ------------------------------------------------------------------------------
 def build_model(config: TrainConfig, venv):
     """An untrained PPO or SAC model on ``venv`` (CPU), seeded."""
     import torch

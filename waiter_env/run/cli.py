@@ -8,10 +8,10 @@ import numpy as np
 
 from ..atomic import write_json, write_npz
 from ..checks import check_plan, failures, outcome_checks
-from ..options import plan_worlds
 from ..console import json_line
 from ..control import CascadedPDGains, ControlError, FeedForward, feedforward_model, with_cup_payload
 from ..env.protocols import make_backend
+from ..options import plan_worlds
 from ..robot.truth import true_robot_model
 from ..scenario import Scenario
 from ..trajectory import Trajectory

@@ -21,8 +21,8 @@ from ..clearance import Clearance
 from ..conditioning import ConditionObjective
 from ..constraints import ExcitationConstraints, ExcitationLimits, check_excitation, coefficient_bounds
 from ..errors import IdentificationError
-from .config import ExcitationConfig
 from ..fourier import FourierTrajectory, period_grid
+from .config import ExcitationConfig
 
 __all__ = ["ConditionObjective", "ExcitationConfig", "ExcitationConstraints", "ExcitationLimits",
            "ExcitationResult", "check_excitation", "optimize_excitation", "seeded_start"]
