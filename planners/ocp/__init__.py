@@ -8,7 +8,7 @@ Modules:
   check          the dense 400 us grid check: constraint ratios, tilt, the cups' motion
   feasibility    can the arm be held along the path at all (before IPOPT runs)
   interrupt      Ctrl-C during a solve ends it cleanly
-  plots          the plan's PNGs; ``plot_alongside`` draws them in a second process
+  plots          the plan's PNGs; alongside: the level-tray check and the plots in forked processes
   cli            ``waiter plan``
 
 The names below load on first use (``waiter_env.lazy``): ``waiter --help`` imports no CasADi.

@@ -47,7 +47,7 @@ def cmd_plan(args) -> int:
     from waiter_env.robot.identified import identified_model
 
     from .planning import OcpOptions, plan
-    from .plot_alongside import PlotsAlongside
+    from .alongside import PlotsAlongside
 
     check_output_folder(args.out)
     scenario = load_scenario(args.scenario)

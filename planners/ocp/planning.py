@@ -17,6 +17,7 @@ from waiter_env.trajectory import Trajectory, dense_grid
 
 from ..errors import PlanningError, PlanningTimeout
 from ..toppra_baseline import BaselineError, LevelTrayPlan, plan_level_tray
+from .alongside import ForkedCall, can_fork
 from .check import check_trajectory
 from .feasibility import holding_violation
 from .nlp import X_DIM, TranscriptionCache
@@ -103,12 +104,16 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
         ocp = WaiterOcp(scenario, model, options, transcriptions)
         ocp.deadline = deadline
         ocp.check_start()
-        reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
-        traj = ocp.trajectory({})
-        if on_solved is not None:
-            on_solved(traj)
-        level = level_check(scenario, model, options, baseline, deadline)
-        meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start)
+        side = baseline_checks_alongside(scenario, model, options, baseline, deadline)
+        try:
+            reports, check = solve_with_refinement(ocp, ocp.initial_guess(baseline))
+            traj = ocp.trajectory({})
+            if on_solved is not None:
+                on_solved(traj)
+            checks = side.result()
+        finally:
+            side.cancel()
+        meta = plan_meta(scenario, ocp, reports, check, baseline, checks, time.perf_counter() - t_start)
         meta["level_tray"]["toppra_error"] = baseline_error
         meta["cup_payload"] = options.cup_payload
         meta["cup_binding"] = scenario.cups.binding() if options.tip else ["slip"] * scenario.cups.count
@@ -161,15 +166,18 @@ def plan_robust(scenario: Scenario, model: RobotModel | None, options: OcpOption
             from None
     baseline = worst_case_baseline(scenario, worst, heavy_model, options.t_e_bounds_s[1])
     nominal.deadline = ocp.deadline = deadline
-    nominal_reports, _ = solve_with_refinement(nominal, nominal.initial_guess(baseline))
-    reports, check = solve_with_refinement(ocp, nominal.last["w"], lam=ocp.multipliers_from(nominal))
-    traj = ocp.trajectory({})
-    if on_solved is not None:
-        on_solved(traj)
-    costs = range_costs(ocp, scenario)
-    level = level_check(worst, heavy_model, options, baseline, deadline)
-    meta = plan_meta(scenario, ocp, reports, check, baseline, level, time.perf_counter() - t_start,
-                     baseline_world=(worst, heavy_model))
+    side = baseline_checks_alongside(worst, heavy_model, options, baseline, deadline)
+    try:
+        nominal_reports, _ = solve_with_refinement(nominal, nominal.initial_guess(baseline))
+        reports, check = solve_with_refinement(ocp, nominal.last["w"], lam=ocp.multipliers_from(nominal))
+        traj = ocp.trajectory({})
+        if on_solved is not None:
+            on_solved(traj)
+        costs = range_costs(ocp, scenario)
+        checks = side.result()
+    finally:
+        side.cancel()
+    meta = plan_meta(scenario, ocp, reports, check, baseline, checks, time.perf_counter() - t_start)
     meta["level_tray"]["planned_for"] = "the worst case: lowest mu, heaviest cups"
     meta["cup_payload"] = options.cup_payload
     meta["robust"] = robust_meta(scenario, cones, check, reports[-1].t_e, nominal_reports[-1].t_e, costs,
@@ -181,6 +189,24 @@ def plan_robust(scenario: Scenario, model: RobotModel | None, options: OcpOption
     meta["cup_cone_coefficient"] = meta["robust"]["cup_cone_coefficient"]
     traj.meta = meta
     return traj.bind(scenario)
+
+
+def baseline_checks_alongside(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
+                              deadline: float | None) -> ForkedCall:
+    """``baseline_checks`` started in a forked child, beside the tilting OCP's solve (``alongside``:
+    they need TOPP-RA's motion alone); inline at ``result()`` where fork is not the platform's way,
+    or without a TOPP-RA motion. The child shows no progress bar: the solve's is the one on screen."""
+    if baseline is None or not can_fork():
+        return ForkedCall.inline(baseline_checks, scenario, model, options, baseline, deadline)
+    return ForkedCall(baseline_checks, scenario, model, replace(options, progress=False), baseline, deadline)
+
+
+def baseline_checks(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
+                    deadline: float | None) -> dict:
+    """What the plan reports of its level-tray baseline in the world TOPP-RA planned for:
+    {"level": ``level_check``, "toppra_ratio": TOPP-RA's dense-grid constraint ratios or None}."""
+    return {"level": level_check(scenario, model, options, baseline, deadline),
+            "toppra_ratio": None if baseline is None else baseline_check(scenario, model, baseline)["constraint_ratio"]}
 
 
 def level_check(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
@@ -228,16 +254,14 @@ def baseline_check(scenario: Scenario, model: RobotModel, baseline: LevelTrayPla
     return check_trajectory(scenario, model, t, q, qd, qdd, x, None, figures=False)
 
 
-def plan_meta(scenario, ocp: WaiterOcp, reports, check, baseline: LevelTrayPlan | None, level: dict | None,
-              wall_s: float, baseline_world: tuple | None = None) -> dict:
-    """The plan.json content; ``baseline_world``: the (scenario, model) TOPP-RA planned for, if
-    not the OCP's."""
+def plan_meta(scenario, ocp: WaiterOcp, reports, check, baseline: LevelTrayPlan | None, checks: dict,
+              wall_s: float) -> dict:
+    """The plan.json content; ``checks``: ``baseline_checks`` of the world TOPP-RA planned for."""
     last = reports[-1]
     t_e = last.t_e
-    level = level or {"t_e": None, "status": "not run", "iterations": 0, "constraint_ratio": None}
+    level = checks["level"] or {"t_e": None, "status": "not run", "iterations": 0, "constraint_ratio": None}
     toppra_t_e = baseline.t_e if baseline is not None else None
-    world = baseline_world or (scenario, ocp.model)
-    toppra_ratio = baseline_check(*world, baseline)["constraint_ratio"] if baseline else None
+    toppra_ratio = checks["toppra_ratio"]
     return {
         "scenario": scenario.to_dict(),
         "t_e": t_e,

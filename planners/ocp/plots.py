@@ -19,14 +19,18 @@ from waiter_env.trajectory import Trajectory
 from .check import cup_motion
 
 
-def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: str | Path) -> list[Path]:
-    """Write the plan figures into out_dir; returns their paths."""
-    out_dir = Path(out_dir)
-    lim, margin = scenario.limits, scenario.limits.margin
-    t = traj.t
-    x = traj.states()
-    paths = []
+FIGURES = ("plan_velocities", "plan_torques", "plan_cups", "plan_path_wrist", "plan_tilt")
 
+
+def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: str | Path,
+              names: tuple[str, ...] = FIGURES) -> list[Path]:
+    """Write the plan figures ``names`` (default all, ``FIGURES``) into out_dir; returns their paths."""
+    out_dir = Path(out_dir)
+    return [_save(_DRAW[name](traj, scenario, model), out_dir / f"{name}.png") for name in names]
+
+
+def _velocities(traj: Trajectory, scenario: Scenario, model: RobotModel):
+    lim, margin, t, x = scenario.limits, scenario.limits.margin, traj.t, traj.states()
     fig = _figure((8, 4.5))
     ax = fig.subplots()
     for j in range(6):
@@ -34,35 +38,43 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     ax.plot(t, x[:, 4] / max(np.abs(x[:, 4]).max(), 1e-12), "k--", label="$\\dot s$ / max")
     _limits(ax, margin)
     _finish(ax, "joint velocities / $\\dot q_{max}$ (Fig. 4)", "$\\dot q_j\\,/\\,\\dot q_{j,max}$, $\\dot s$ / max")
-    paths.append(_save(fig, out_dir / "plan_velocities.png"))
+    return fig
 
+
+def _torques(traj: Trajectory, scenario: Scenario, model: RobotModel):
+    lim, margin, t = scenario.limits, scenario.limits.margin, traj.t
     fig = _figure((8, 4.5))
     ax = fig.subplots()
     for j in range(6):
         ax.plot(t, traj.tau_ff[:, j] / lim.tau_max_nm[j], label=f"$Q_{{M{j + 1}}}$")
     _limits(ax, margin)
     _finish(ax, "motor torques / $Q_{M,max}$ (Fig. 5)", "$Q_{Mj}\\,/\\,Q_{Mj,max}$")
-    paths.append(_save(fig, out_dir / "plan_torques.png"))
+    return fig
 
+
+def _cups(traj: Trajectory, scenario: Scenario, model: RobotModel):
+    margin, t = scenario.limits.margin, traj.t
     forces = np.array([model.cup_specific_forces(*k) for k in zip(traj.q, traj.qd, traj.qdd)])
     n_cups = forces.shape[1]
     fig = _figure((8, 2.2 * n_cups))
-    axes = fig.subplots(n_cups, 1, sharex=True)
-    for i, ax in enumerate(np.atleast_1d(axes)):
+    axes = np.atleast_1d(fig.subplots(n_cups, 1, sharex=True))
+    for i, ax in enumerate(axes):
         ax.plot(t, np.hypot(forces[:, i, 0], forces[:, i, 1]), label=f"$a_{{T,{i + 1}}}$")
         ax.plot(t, margin * scenario.cups.mu * forces[:, i, 2], "r--", label="0.9 $\\mu\\, a_z$")
         ax.plot(t, scenario.cups.mu * forces[:, i, 2], "r:", lw=0.8, label="$\\mu\\, a_z$")
         ax.set_ylabel(f"cup {i + 1} in m/s$^2$")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)  # off the curves
         ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].set_title("cup tangential acceleration against the friction limit (Figs. 6-9)")
-    np.atleast_1d(axes)[-1].set_xlabel("t in s")
-    paths.append(_save(fig, out_dir / "plan_cups.png"))
+    axes[0].set_title("cup tangential acceleration against the friction limit (Figs. 6-9)")
+    axes[-1].set_xlabel("t in s")
+    return fig
 
+
+def _path_wrist(traj: Trajectory, scenario: Scenario, model: RobotModel):
+    t, x = traj.t, traj.states()
     fig = _figure((8, 5))
     axes = fig.subplots(2, 1, sharex=True)
     axes[0].plot(t, x[:, 0], "k", label="s")
-    axes[0].set_ylabel("s")
     for j in range(3):
         axes[1].plot(t, np.degrees(x[:, 1 + j]), label=f"$q_{j + 4}$")
     axes[0].set_ylabel("path parameter s")
@@ -72,8 +84,11 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)  # off the curves
     axes[0].set_title("path parameter and wrist angles (Fig. 10)")
     axes[1].set_xlabel("t in s")
-    paths.append(_save(fig, out_dir / "plan_path_wrist.png"))
+    return fig
 
+
+def _tilt(traj: Trajectory, scenario: Scenario, model: RobotModel):
+    t = traj.t
     speed, accel, tilt = cup_motion(model, traj.q, traj.qd, traj.qdd)
     fig = _figure((8, 3.5))
     ax = fig.subplots()
@@ -89,8 +104,11 @@ def plot_plan(traj: Trajectory, scenario: Scenario, model: RobotModel, out_dir: 
     ax.set_xlabel("t in s")
     ax.grid(alpha=0.3)
     ax.set_title("tray tilt and cup motion")
-    paths.append(_save(fig, out_dir / "plan_tilt.png"))
-    return paths
+    return fig
+
+
+_DRAW = {"plan_velocities": _velocities, "plan_torques": _torques, "plan_cups": _cups,
+         "plan_path_wrist": _path_wrist, "plan_tilt": _tilt}
 
 
 def _limits(ax, margin: float) -> None:
