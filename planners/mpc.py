@@ -81,7 +81,7 @@ class MpcConfig:
     tol: float = 1e-4
     min_remaining_s: float = 0.15
     funnel_nodes: int = 1
-    cone_tightening: float = 0.985
+    cone_tightening: float = 0.99
     credit_delay_s: float = 0.05
     back_off_step: float = 0.01
 
