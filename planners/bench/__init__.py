@@ -17,6 +17,9 @@ Methods, all played in WaiterEnv's "jerk" mode on the same plant:
   rl-residual  residual RL on TOPP-RA's motion at the known mu (``planners.rl.residual``): the
            trained policy (default ``planners.rl.SHIPPED_RESIDUAL_POLICY``) tilts the tray and
            scales the timing of that reference;
+  rl-residual-reference  the same controller with the action held at zero: what the trained
+           residual starts from (TOPP-RA's timing, 10 % faster after the start, with the tilt rule),
+           its config from the rl-residual policy's sidecar; it needs no torch;
   naive    a level-tray motion at a constant, low speed with smooth (jerk-continuous) ramps, its
            duration fixed once on the nominal scenario so that every cup sticks with margin
            (stick ratio <= ``naive_stick_ratio`` at mu - 15 %) and velocities and torques stay

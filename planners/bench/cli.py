@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated scenario families: paper, randomized, uncertain (default paper,randomized)")
     p.add_argument("--methods", default=None,
                    help="comma-separated subset of planner,planner-robust,oracle,mpc,toppra,rl,rl-residual,"
-                        "naive (default all)")
+                        "rl-residual-reference,naive (default all)")
     add_ray_arguments(p, "each episode")
     p.set_defaults(func=cmd_bench)
 
@@ -54,7 +54,7 @@ def cmd_bench(args) -> int:
         try:
             require_rl("the methods rl and rl-residual")
         except MissingExtraError as exc:
-            others = ",".join(m for m in config.methods if not m.startswith("rl")) or "planner"
+            others = ",".join(m for m in config.methods if m not in ("rl", "rl-residual")) or "planner"
             raise MissingExtraError(f"{exc}, or leave them out: --methods {others}") from None
     from ..cluster.cli import cluster_from_args, report_retries
 

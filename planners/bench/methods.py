@@ -95,12 +95,14 @@ class Methods:
             return RLPolicy(env, self._rl_model), None
         if method == "mpc":
             return self._mpc_policy(known, env.control_dt_s), None
-        if method == "rl-residual":
+        if method in ("rl-residual", "rl-residual-reference"):
             from ..rl import residual_policy
+            from ..rl.residual import ReferenceAction
             traj = self._cached("toppra", known, self._toppra)
             if isinstance(traj, Exception):
                 return traj, None
-            policy = residual_policy(env, known, self.residual_path, self._residual_model, traj)
+            model = self._residual_model if method == "rl-residual" else ReferenceAction()
+            policy = residual_policy(env, known, self.residual_path, model, traj)
             return policy, policy.reset_options()
         traj = self.motion(method, known, oracle or known)
         if isinstance(traj, Exception):

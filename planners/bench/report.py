@@ -65,6 +65,7 @@ KNEW = {  # what each method is told, beside what the env observes (docs/env.md)
     "mpc": "the known scenario and its ranges, then what the env observes: it re-plans from the measured state",
     "rl": "what the env observes (path and joint state, each cup's offset on the tray)",
     "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu",
+    "rl-residual-reference": "rl-residual's reference alone (its action held at zero), open loop",
     "naive": "the nominal scenario, open loop",
 }
 FAMILY_KNOWN = {"paper": "the paper's scenario as it is (the plant runs its [truth] robot)",

@@ -451,6 +451,15 @@ class WaiterResidualEnv(gym.Env):
 
 
 # --- the trained policy in WaiterEnv -------------------------------------------------------
+class ReferenceAction:
+    """The residual's reference as a policy model: ``predict`` gives the zero action (TOPP-RA's
+    timing with the reference's boost and the tilt rule, the module docstring). ``ResidualPolicy``
+    with it plays what the trained residual starts from: the bench's ``rl-residual-reference``."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        return np.zeros(3, np.float32), None
+
+
 class ResidualPolicy:
     """A trained residual model as a ``waiter_env.env.protocols.Policy`` for WaiterEnv (jerk mode).
 

@@ -12,7 +12,7 @@ from planners.bench import (METHODS, BenchConfig, BenchError, Variant, draw_vari
                             one_math_thread, oracle_scenario, run_bench, run_episode_spec, smooth_cruise,
                             variant_scenarios)
 from waiter_env.checks import SLIP_LIMIT_M
-from planners.toppra_baseline import LevelTrayPath, level_tray_trajectory
+from planners.toppra_baseline import LevelTrayPath, level_tray_trajectory, plan_level_tray
 from support import error_line, waiter
 
 
@@ -31,6 +31,17 @@ def test_tiny_bench_has_all_four_rows_and_the_planner_succeeds(tiny_bench):
     md = (out / "bench.md").read_text()
     assert all(f"| {m} |" in md for m in METHODS)
     assert (out / "bench.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_residual_reference_row_plays_the_residual_controller_at_zero_action(tiny_bench, scenario, model):
+    """rl-residual-reference: rl-residual's controller with the action held at zero, TOPP-RA's timing
+    at the known mu made 10 % faster after the start (ResidualConfig.lambda_boost); the trained
+    policy's row differs from it."""
+    row = {r["method"]: r for r in tiny_bench[0].rows}
+    reference, level_t_e = row["rl-residual-reference"], plan_level_tray(scenario, model).t_e
+    assert reference["success_rate"] == 1.0
+    assert level_t_e / 1.1 < reference["t_e_mean_s"] < level_t_e
+    assert reference["t_e_mean_s"] != row["rl-residual"]["t_e_mean_s"]
 
 
 def test_time_optimal_beats_level_tray_beats_naive(tiny_bench):
