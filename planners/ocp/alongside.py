@@ -23,6 +23,10 @@ from waiter_env.errors import WaiterError
 PLOT_GROUPS = (("plan_cups", "plan_path_wrist"), ("plan_velocities", "plan_torques", "plan_tilt"))
 
 
+class ChildError(WaiterError, RuntimeError):
+    """A call run in a forked child died, or raised what cannot be sent back."""
+
+
 class PlotError(WaiterError, RuntimeError):
     """Drawing the plan's figures failed."""
 
@@ -57,7 +61,7 @@ class ForkedCall:
             kind, value = self._receive.recv()
         except EOFError:  # the child died without a word
             self.process.join()
-            raise PlotError(f"{self.fn.__name__} in its child process ended with exit code "
+            raise ChildError(f"{self.fn.__name__} in its child process ended with exit code "
                             f"{self.process.exitcode}") from None
         self.process.join()
         if kind == "raise":
@@ -79,7 +83,7 @@ def _child(fn, args, send) -> None:
     try:
         pickle.dumps(outcome)
     except Exception:
-        outcome = ("raise", PlotError(f"{fn.__name__}: {type(outcome[1]).__name__}: {outcome[1]}"))
+        outcome = ("raise", ChildError(f"{fn.__name__}: {type(outcome[1]).__name__}: {outcome[1]}"))
     send.send(outcome)
     send.close()
     os._exit(0)

@@ -194,9 +194,11 @@ def plan_robust(scenario: Scenario, model: RobotModel | None, options: OcpOption
 def baseline_checks_alongside(scenario, model, options: OcpOptions, baseline: LevelTrayPlan | None,
                               deadline: float | None) -> ForkedCall:
     """``baseline_checks`` started in a forked child, beside the tilting OCP's solve (``alongside``:
-    they need TOPP-RA's motion alone); inline at ``result()`` where fork is not the platform's way,
-    or without a TOPP-RA motion. The child shows no progress bar: the solve's is the one on screen."""
-    if baseline is None or not can_fork():
+    they need TOPP-RA's motion alone) when the level-tray OCP is asked for; inline at ``result()``
+    otherwise (the ratios alone take a quarter second: not worth a process in a bench worker), where
+    fork is not the platform's way, or without a TOPP-RA motion. The child shows no progress bar:
+    the solve's is the one on screen."""
+    if baseline is None or not options.level_check or not can_fork():
         return ForkedCall.inline(baseline_checks, scenario, model, options, baseline, deadline)
     return ForkedCall(baseline_checks, scenario, model, replace(options, progress=False), baseline, deadline)
 
