@@ -9,7 +9,10 @@ import gymnasium as _gym
 
 RESIDUAL_ENV_ID = "WaiterResidual-v0"
 RESIDUAL_MAX_STEPS = 600  # ResidualConfig.max_steps' default
+PATH_ENV_ID = "WaiterPath-v0"
+PATH_MAX_STEPS = 500  # PathConfig.max_steps' default
 
-if RESIDUAL_ENV_ID not in _gym.registry:
-    _gym.register(id=RESIDUAL_ENV_ID, entry_point="planners.rl.residual:WaiterResidualEnv",
-                  max_episode_steps=RESIDUAL_MAX_STEPS)
+for _id, _entry, _steps in ((RESIDUAL_ENV_ID, "planners.rl.residual:WaiterResidualEnv", RESIDUAL_MAX_STEPS),
+                            (PATH_ENV_ID, "planners.rl.path:WaiterPathEnv", PATH_MAX_STEPS)):
+    if _id not in _gym.registry:
+        _gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps)

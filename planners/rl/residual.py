@@ -54,19 +54,18 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
-import pinocchio as pin
 from scipy.linalg import expm
 
 from waiter_env.env.policies import chain_state, deadbeat_gain
-from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
+from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
 from .. import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
+from .interface import ControllerEnv
+from .level import G, LevelGeometry
 
 OBS_SIZE = 26
-G = 9.81
 MU_NOMINAL = 0.34
 
 
@@ -161,8 +160,9 @@ def toppra_reference(known: Scenario) -> Trajectory:
     return level_tray_trajectory(known, model, base.path, base.t_e, base.sample, {"method": "toppra", "t_e": base.t_e})
 
 
-class ResidualReference:
-    """Everything the residual controller needs of one known world, precomputed on grids.
+class ResidualReference(LevelGeometry):
+    """Everything the residual controller needs of one known world, precomputed on grids: the
+    level-tray geometry (``LevelGeometry``) and TOPP-RA's timing along it.
 
     Args:
         known: the scenario as the method knows it.
@@ -173,30 +173,15 @@ class ResidualReference:
 
     def __init__(self, known: Scenario, trajectory: Trajectory | None = None, control_dt_s: float = 0.01,
                  n_grid: int = 1001):
-        from ..toppra_baseline import LevelTrayPath
-
-        self.known = known
-        self.model = known.robot_model()
+        super().__init__(known, n_grid)
         self.trajectory = trajectory if trajectory is not None else toppra_reference(known)
         self.t_e = float(self.trajectory.t_e)
-        self.mu = float(known.cups.mu)
-        self.jerk_max = np.asarray(known.limits.chain_jerk_max, float)
-        level = LevelTrayPath(self.model, known.wrist_path())
-        self.s_grid = np.linspace(0.0, 1.0, n_grid)
-        self.q_l, self.q_l1, self.q_l2 = (level(self.s_grid, k) for k in range(3))  # (n, 6) each
-        self.tilt_map = np.array([self._tilt_map(q) for q in self.q_l])  # (n, 3, 2)
         # the level reference's mean in-plane specific force on the control grid, and beyond t_e
         self.t_grid = np.arange(0.0, self.t_e + 0.5, control_dt_s)
         x = self.states(self.t_grid)
-        q, qd, qdd = level.joint_motion(x[:, 0], x[:, 4], x[:, 8])
+        q, qd, qdd = self.path.joint_motion(x[:, 0], x[:, 4], x[:, 8])
         self.f_ref = np.array([self.model.cup_specific_forces(*k).mean(axis=0)[:2] for k in zip(q, qd, qdd)]) / G
         self.wrist0 = self.trajectory.x_nodes[0, 1:4].copy()
-
-    def _tilt_map(self, q: np.ndarray) -> np.ndarray:
-        """(3, 2): wrist offsets per unit rotation of E about its own x and y axes."""
-        m = self.model
-        J = pin.computeFrameJacobian(m.model, m.data, np.asarray(q, float), m.tray_frame, pin.LOCAL)
-        return np.linalg.solve(J[3:6, 3:6], np.eye(3)[:, :2])
 
     def states(self, t_s) -> np.ndarray:
         """The reference's chain state (m, 12) at times t_s (its end state after t_e)."""
@@ -210,15 +195,6 @@ class ResidualReference:
             return np.array([1.0, 0.0, 0.0])
         x = self.states(tau)[0]
         return x[[0, 4, 8]]
-
-    def level(self, s: float):
-        """Level-tray q, q', q'' (6,) each and the tilt map (3, 2) at s (linear interpolation)."""
-        s = min(max(s, 0.0), 1.0)
-        f = s * (len(self.s_grid) - 1)
-        i = min(int(f), len(self.s_grid) - 2)
-        w = f - i
-        lerp = lambda a: (1 - w) * a[i] + w * a[i + 1]
-        return lerp(self.q_l), lerp(self.q_l1), lerp(self.q_l2), lerp(self.tilt_map)
 
     def force_ahead(self, tau: float, ahead_s: float) -> np.ndarray:
         i = min(int(round((tau + ahead_s) / (self.t_grid[1] - self.t_grid[0]))), len(self.t_grid) - 1)
@@ -267,21 +243,11 @@ class ResidualController:
         self.tau, self.clock = 0.0, None  # clock: lambda, lambda_dot; the first action sets lambda
         self.theta = np.zeros((3, 2))  # rows: angle, rate, acceleration; columns: about x, y
 
-    def _commanded_joints(self, x: np.ndarray):
-        """q, qd, qdd (6,) of the commanded chain state x (12,): q1..q3 from the level path (the
-        wrist centre depends on s alone), q4..q6 the chain's own."""
-        s, sd, sdd = x[0], x[4], x[8]
-        q_l, q1, q2, _ = self.ref.level(s)
-        q = np.concatenate([q_l[:3], x[1:4]])
-        qd = np.concatenate([q1[:3] * sd, x[5:8]])
-        qdd = np.concatenate([q2[:3] * sd * sd + q1[:3] * sdd, x[9:12]])
-        return q, qd, qdd
-
     def observation(self, obs: np.ndarray) -> np.ndarray:
         """The agent's observation (OBS_SIZE,) float32 from WaiterEnv's raw observation."""
         obs = np.asarray(obs, float)
         x = chain_state(obs)
-        f = self.ref.model.cup_specific_forces(*self._commanded_joints(x))
+        f = self.ref.model.cup_specific_forces(*self.ref.commanded_joints(x))
         stick = float(np.max(self.ref.known.cups.stick_ratios(f, self.ref.mu)))
         offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
         slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
@@ -348,14 +314,9 @@ class ResidualController:
 
 
 # --- the training env -----------------------------------------------------------------------
-class WaiterResidualEnv(gym.Env):
-    """Residual RL on the TOPP-RA level-tray motion (module docstring) over WaiterEnv's worlds.
-
-    One WaiterEnv (``"waiter_env:waiter_env/Waiter-v0"``, jerk mode) whose world changes per
-    episode through ``reset(options={"world": ...})``: the paper's (the scenario's own [truth]) or
-    a draw of WaiterEnv's domain randomization (``RandomizeConfig``, the bench's randomized
-    family). The TOPP-RA reference of a world costs about a second, so a pool of
-    ``world_pool`` randomized worlds is kept and refreshed (``new_world_probability``).
+class WaiterResidualEnv(ControllerEnv):
+    """Residual RL on the TOPP-RA level-tray motion (module docstring) over WaiterEnv's worlds
+    (``interface.ControllerEnv``); a world's TOPP-RA reference costs about a second.
 
     Args:
         scenario: the nominal scenario TOML (default: the paper's).
@@ -363,91 +324,19 @@ class WaiterResidualEnv(gym.Env):
         families: "paper", "randomized" or both (the mix of ``paper_probability``).
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
-
     def __init__(self, scenario: str | None = None, config: ResidualConfig | dict | None = None,
                  families: tuple[str, ...] = ("paper", "randomized"), render_mode: str | None = None):
-        from waiter_env.env.randomization import RandomizeConfig
-        from waiter_env.env.waiter import EnvConfig
-
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"unknown render_mode {render_mode!r} (known: rgb_array)")
-        self.render_mode = render_mode
         self.cfg = ResidualConfig.from_dict(config) if isinstance(config, dict) else (config or ResidualConfig())
-        unknown = sorted(set(families) - {"paper", "randomized"})
-        if unknown or not families:
-            raise ValueError(f"unknown world family {unknown[0] if unknown else '(none)'!r} (known: paper, randomized)")
-        self.families = tuple(families)
-        scenario = str(scenario or PAPER_SCENARIO)
-        self.nominal = load_scenario(scenario)
-        self.env = gym.make("waiter_env:waiter_env/Waiter-v0", scenario=scenario, action_mode="jerk",
-                            render_mode=render_mode, config=EnvConfig(max_episode_s=self.cfg.max_steps * 0.01),
-                            max_episode_steps=-1)  # it truncates itself at max_steps
-        self.dt = self.env.unwrapped.control_dt_s
-        self.randomize = RandomizeConfig()
-        self._paper = None
-        self._pool: list = []  # (World, ResidualReference)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-        self.observation_space = gym.spaces.Box(-20.0, 20.0, (OBS_SIZE,), np.float32)
-        self.controller: ResidualController | None = None
-        self._world_rng = None
+        super().__init__(scenario, families, render_mode, OBS_SIZE)
 
-    def _world(self):
-        from waiter_env.env.randomization import World
+    def _build(self, known: Scenario) -> ResidualReference:
+        return ResidualReference(known, control_dt_s=self.dt)
 
-        rng = self._world_rng
-        only_paper = "randomized" not in self.families
-        if only_paper or ("paper" in self.families and rng.random() < self.cfg.paper_probability):
-            if self._paper is None:
-                self._paper = (World(), ResidualReference(self.nominal, control_dt_s=self.dt))
-            return self._paper
-        if len(self._pool) < self.cfg.world_pool or rng.random() < self.cfg.new_world_probability:
-            world = self.randomize.draw(rng, self.nominal.cups.count)
-            entry = (world, ResidualReference(world.known(self.nominal), control_dt_s=self.dt))
-            if len(self._pool) >= self.cfg.world_pool:
-                self._pool.pop(int(rng.integers(len(self._pool))))
-            self._pool.append(entry)
-            return entry
-        return self._pool[int(rng.integers(len(self._pool)))]
+    def _controller(self, reference: ResidualReference) -> ResidualController:
+        return ResidualController(reference, self.dt, self.cfg, self.env.unwrapped.obs_slices())
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None or self._world_rng is None:
-            self._world_rng = np.random.default_rng([int(self.np_random.integers(2**31)), 0x574F524C44])
-        world, reference = self._world()
-        self.controller = ResidualController(reference, self.dt, self.cfg, self.env.unwrapped.obs_slices())
-        obs, info = self.env.reset(seed=int(self.np_random.integers(2**31 - 1)),
-                                   options={"world": world, "wrist0_rad": reference.wrist0})
-        self._raw = obs
-        self._slip = np.asarray(info["cup_slip_m"], float).copy()
-        self._world_name = "paper" if world.is_nominal else f"randomized {world.truth_seed}"
-        return self.controller.observation(obs), {"world": self._world_name}
-
-    def step(self, action):
-        u = self.controller.command(action, self._raw)
-        s_old = float(self._raw[0])
-        obs, _, term, trunc, info = self.env.step(u)
-        self._raw = obs
-        cfg = self.cfg
-        success = bool(info["is_success"])
-        failed = info.get("failure") is not None
-        slip = np.asarray(info["cup_slip_m"], float)
-        stick = np.asarray(info["constraint_ratios"]["stick"], float)
-        r = (cfg.progress * (float(obs[0]) - s_old) - cfg.time_cost_per_s * self.dt
-             - cfg.slip_per_mm * float(np.maximum(slip - self._slip, 0.0).sum()) / 1e-3
-             - cfg.stick_weight * float(np.maximum(np.minimum(stick, 3.0) - cfg.stick_soft, 0.0).sum())
-             + cfg.success_bonus * success - cfg.failure_penalty * failed)
-        self._slip = slip.copy()
-        return self.controller.observation(obs), float(r), bool(term), bool(trunc), {**info, "world": self._world_name}
-
-    def render(self):
-        return self.env.render()
-
-    def close(self) -> None:
-        if self.env is not None:
-            self.env.close()
-            self.env = None
-
+    def _reset_options(self, reference: ResidualReference) -> dict:
+        return {"wrist0_rad": reference.wrist0}
 
 
 # --- the trained policy in WaiterEnv -------------------------------------------------------
