@@ -13,9 +13,9 @@ Action a in [-1, 1]^3, held for one control step (10 ms):
         first-order lag (``sdd_lag_s``, jerk-limited), the way a drive's acceleration follows its
         demand. A speed governor, as an industrial robot's speed override, keeps s_dot below the
         joint-speed cap of the level path (``speed_limit_ratio`` of each qd_max) and below the
-        braking envelope sqrt(2 brake (1 - end_margin - s)); in the last ``dock_zone`` of the path
-        a critically damped law (poles at -``dock_omega``) brings s to 1 at rest. So any action
-        ends at s = 1; what the agent learns is how fast it may go without a cup sliding.
+        braking envelope min(sqrt(2 brake (1 - s)), end_rate (1 - s)), whose linear tail brings s
+        to 1 at rest without a switch. So any action ends at s = 1; what the agent learns is how
+        fast it may go, and where to brake itself, without a cup sliding.
   a[1:] a tilt theta_max a[1:] about E's x and y axes, added to the physics rule's: a cup sticks
         while |f_t| <= mu f_n for its specific force f = a - g in E (eq. 18), and leaning the tray's
         normal toward a - g turns f_t into f_n. The rule tilts by tilt_gain (-f_y, f_x) / g of the
@@ -67,9 +67,8 @@ class PathConfig:
         speed_gain_1_s: the governor's gain from the speed cap's excess to s_ddot, 1/s.
         brake_1_s2: the deceleration the braking envelope plans with, 1/s^2 (below sdd_max, so
             the lag leaves room).
-        end_margin: the envelope brakes for s = 1 - end_margin ...
-        dock_zone: ... and beyond 1 - dock_zone the docking law takes s to 1.
-        dock_omega: the docking law's poles, rad/s.
+        end_rate_1_s: the envelope's linear tail, s_dot <= end_rate (1 - s): s reaches 1 as
+            exp(-end_rate t).
         speed_limit_ratio: the speed cap keeps every joint of the level path at this fraction
             of its qd_max.
         theta_max_rad: a[1:] = +-1 tilts the tray by this much about E's x / y axis.
@@ -84,18 +83,16 @@ class PathConfig:
             (``interface.ControllerEnv``).
     """
 
-    sdd_max_1_s2: float = 3.0
+    sdd_max_1_s2: float = 1.5
     sdd_lag_s: float = 0.03
     speed_gain_1_s: float = 12.0
-    brake_1_s2: float = 1.0
-    end_margin: float = 0.01
-    dock_zone: float = 0.03
-    dock_omega: float = 15.0
+    brake_1_s2: float = 0.6
+    end_rate_1_s: float = 4.0
     speed_limit_ratio: float = 0.9
     theta_max_rad: float = 0.35
     tilt_gain: float = 0.5
-    tilt_omega: float = 10.0
-    tilt_fade: float = 0.05
+    tilt_omega: float = 20.0
+    tilt_fade: float = 0.02
     horizon_steps: int = 3
     time_cost_per_s: float = 4.0
     progress: float = 10.0
@@ -119,15 +116,12 @@ class PathConfig:
         return cls(**values)
 
     def __post_init__(self):
-        for name in ("sdd_max_1_s2", "sdd_lag_s", "speed_gain_1_s", "brake_1_s2", "dock_zone", "dock_omega",
-                     "theta_max_rad", "tilt_omega", "tilt_fade", "max_steps", "world_pool"):
+        for name in ("sdd_max_1_s2", "sdd_lag_s", "speed_gain_1_s", "brake_1_s2", "end_rate_1_s", "theta_max_rad",
+                     "tilt_omega", "tilt_fade", "max_steps", "world_pool"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PathConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 < self.speed_limit_ratio <= 1.0:
             raise ValueError(f"PathConfig.speed_limit_ratio must be in (0, 1], got {self.speed_limit_ratio}")
-        if not 0.0 <= self.end_margin < self.dock_zone < 0.5:
-            raise ValueError(f"PathConfig needs 0 <= end_margin < dock_zone < 0.5, got {self.end_margin}, "
-                             f"{self.dock_zone}")
         if self.horizon_steps < 3:
             raise ValueError(f"PathConfig.horizon_steps must be >= 3, got {self.horizon_steps}")
         for name in ("paper_probability", "new_world_probability"):
@@ -180,17 +174,13 @@ class PathController:
 
     def speed_cap(self, s: float) -> float:
         """The governor's bound on s_dot at s: the joint-speed cap and the braking envelope."""
-        c = self.cfg
-        return min(self.geo.joint_speed_cap(s), float(np.sqrt(2 * c.brake_1_s2 * max(1.0 - c.end_margin - s, 0.0))))
+        c, rest = self.cfg, max(1.0 - s, 0.0)
+        return min(self.geo.joint_speed_cap(s), float(np.sqrt(2 * c.brake_1_s2 * rest)), c.end_rate_1_s * rest)
 
     def _demand(self, a0: float, p: np.ndarray) -> float:
-        """s_ddot asked for at path state p: the action, under the governor, or the docking law."""
+        """s_ddot asked for at path state p: the action, under the governor."""
         c, (s, sd, _) = self.cfg, p
-        if s > 1.0 - c.dock_zone and sd <= 1.2 * np.sqrt(2 * c.brake_1_s2 * c.dock_zone):
-            w = c.dock_omega
-            demand = -w * w * (s - 1.0) - 2 * w * sd
-        else:
-            demand = min(a0 * c.sdd_max_1_s2, c.speed_gain_1_s * (self.speed_cap(s) - sd))
+        demand = min(a0 * c.sdd_max_1_s2, c.speed_gain_1_s * (self.speed_cap(s) - sd))
         return float(np.clip(demand, -c.sdd_max_1_s2, c.sdd_max_1_s2))
 
     def _advance(self, p: np.ndarray, a0: float) -> np.ndarray:
