@@ -31,10 +31,15 @@ class Methods:
         self.transcriptions = TranscriptionCache()  # one compiled OCP serves every draw
 
     @property
+    def rl_path(self):
+        from ..rl import SHIPPED_POLICY
+        return self.config.policy or SHIPPED_POLICY
+
+    @property
     def _rl_model(self):
         if "rl" not in self._models:
             from ..rl import load_model
-            self._models["rl"] = load_model(self.config.policy)
+            self._models["rl"] = load_model(self.rl_path)
         return self._models["rl"]
 
     @property
@@ -91,8 +96,12 @@ class Methods:
 
         from ..rl import RLPolicy
 
-        if method == "rl":
-            return RLPolicy(env, self._rl_model), None
+        if method in ("rl", "rl-reference"):
+            from ..rl import load_meta, path_policy
+            if method == "rl" and load_meta(self.rl_path).get("method") != "path":
+                return RLPolicy(env, self._rl_model), None  # a policy on Waiter-v0's own jerk action
+            policy = path_policy(env, known, self.rl_path, self._rl_model if method == "rl" else None)
+            return policy, policy.reset_options()
         if method == "mpc":
             return self._mpc_policy(known, env.control_dt_s), None
         if method in ("rl-residual", "rl-residual-reference"):

@@ -50,13 +50,14 @@ from waiter_env.lazy import exports_of, lazy_exports
 
 _EXPORTS = exports_of({
     ".config": ("ALGORITHMS", "METHODS", "ENV_IDS", "ASSETS", "SHIPPED_POLICY", "SHIPPED_RESIDUAL_POLICY",
-                "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS", "TrainingError", "require_rl", "TrainConfig",
+                "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS", "SHIPPED_PATH_HYPERPARAMS", "SHIPPED_JERK_POLICY", "TrainingError", "require_rl", "TrainConfig",
                 "TrainResult", "config_from_hyperparams"),
     ".envs": ("observation_scale", "ScaledObservation", "SuccessInfo", "scratch_wrapper", "make_env", "vector_env",
               "eval_env"),
     ".training": ("train", "evaluate", "build_model", "save_model", "plot_curve", "tensorboard_folder", "policy_meta"),
-    ".policy": ("load_meta", "load_model", "residual_config", "RLPolicy", "residual_policy"),
+    ".policy": ("load_meta", "load_model", "residual_config", "RLPolicy", "residual_policy", "path_policy"),
     ".residual": ("ResidualConfig", "WaiterResidualEnv"),
+    ".path": ("PathConfig", "WaiterPathEnv", "PathPolicy"),
 })
 __all__ = sorted(_EXPORTS)
 __getattr__ = lazy_exports(__name__, _EXPORTS)

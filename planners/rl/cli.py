@@ -11,8 +11,9 @@ from ..cluster.cli import add_ray_arguments
 
 DESCRIPTION = """\
 Train stable-baselines3 PPO on WaiterEnv: residual RL on the TOPP-RA level-tray motion (--method
-residual, the default: the agent learns the tray tilt and the timing) or from scratch on the env's
-jerk action (--method scratch, PPO or SAC). SubprocVecEnv workers (forkserver), seeded; SB3's
+residual, the default: the agent learns the tray tilt and the timing), from scratch on the path
+(--method path, WaiterPath-v0: the agent sets the path's clock rate and the tray's lean) or from
+scratch on the env's jerk action (--method scratch, PPO or SAC). SubprocVecEnv workers (forkserver), seeded; SB3's
 Monitor, EvalCallback and CheckpointCallback; writes the policy zip and its JSON sidecar,
 best_model.zip, checkpoints, curve.png and train.json to --out, all atomically. --hyperparams reads
 an RL Baselines3 Zoo YAML; --steps, --envs, --seed given on the command line override it."""
@@ -24,11 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=DESCRIPTION,
         epilog="example (the shipped residual policy): waiter train --hyperparams "
                "planners/assets/residual_ppo.yml --seed 0 --out logs/train_residual")
-    p.add_argument("--method", choices=("residual", "scratch"), default=None,
-                   help="residual (default) or scratch; with --hyperparams the YAML's env id decides")
+    p.add_argument("--method", choices=("residual", "path", "scratch"), default=None,
+                   help="residual (default), path (from scratch on WaiterPath-v0) or scratch (from scratch on "
+                        "Waiter-v0's jerk action); with --hyperparams the YAML's env id decides")
     p.add_argument("--algo", choices=("ppo", "sac"), default=None, help="algorithm (default ppo; sac: scratch only)")
     p.add_argument("--hyperparams", type=Path, default=None, metavar="FILE",
-                   help="RL Baselines3 Zoo YAML (planners/assets/residual_ppo.yml, scratch_ppo.yml)")
+                   help="RL Baselines3 Zoo YAML (planners/assets/residual_ppo.yml, path_ppo.yml, scratch_ppo.yml)")
     p.add_argument("--steps", type=int, default=None, help="environment steps in total (default 150000)")
     p.add_argument("--envs", type=int, default=None, help="SubprocVecEnv workers (default 2)")
     p.add_argument("--seed", type=int, default=None, help="seed of the policy and the envs (default 0)")

@@ -12,17 +12,22 @@ from waiter_env.env.protocols import require_extra
 from waiter_env.errors import WaiterError
 from waiter_env.scenario import PAPER_SCENARIO
 
+from .path import PathConfig
 from .residual import ResidualConfig
 
 ALGORITHMS = ("ppo", "sac")
-METHODS = ("residual", "scratch")
-ENV_IDS = {"scratch": "waiter_env:waiter_env/Waiter-v0", "residual": "planners.rl.residual:WaiterResidual-v0"}
+METHODS = ("residual", "path", "scratch")
+ENV_IDS = {"scratch": "waiter_env:waiter_env/Waiter-v0", "residual": "planners.rl.residual:WaiterResidual-v0",
+           "path": "planners.rl.path:WaiterPath-v0"}
+CONTROLLER_METHODS = ("residual", "path")  # their env takes config= its own dataclass
 RL_MODULES = ("torch", "stable_baselines3")  # the [rl] extra: pip install "waiter[rl]"
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
-SHIPPED_POLICY = ASSETS / "ppo_waiter.zip"  # the from-scratch PPO
+SHIPPED_POLICY = ASSETS / "path_ppo_waiter.zip"  # the from-scratch PPO on the path
+SHIPPED_JERK_POLICY = ASSETS / "ppo_waiter.zip"  # the from-scratch PPO on Waiter-v0's jerk action
 SHIPPED_RESIDUAL_POLICY = ASSETS / "residual_ppo_waiter.zip"
 SHIPPED_HYPERPARAMS = ASSETS / "residual_ppo.yml"
 SHIPPED_SCRATCH_HYPERPARAMS = ASSETS / "scratch_ppo.yml"
+SHIPPED_PATH_HYPERPARAMS = ASSETS / "path_ppo.yml"
 EPISODE_S = 4.0  # Waiter-v0's time limit, for the time observation's scale
 
 
@@ -40,7 +45,8 @@ class TrainConfig:
     """How ``train`` runs (validated on construction).
 
     Attributes:
-        method: "residual" (default) or "scratch" (module docstring).
+        method: "residual" (default), "path" (from scratch on WaiterPath-v0) or "scratch" (from
+            scratch on Waiter-v0's jerk action).
         algo: "ppo" (default) or "sac".
         total_steps: environment steps over all workers.
         n_envs: SubprocVecEnv workers, one env each.
@@ -53,6 +59,7 @@ class TrainConfig:
             10 is less than a clumsy attempt costs in slip and limit penalties, 100 makes failing the
             worst choice. Evaluation uses the env's default reward.
         residual: "residual": the action ranges, worlds and training reward (ResidualConfig).
+        path: "path": the action ranges, worlds and training reward (PathConfig).
         checkpoint_every: environment steps between checkpoints (0: none).
         eval_every: environment steps between EvalCallback evaluations (0: none).
         eval_episodes: episodes per evaluation and in the final one.
@@ -83,6 +90,7 @@ class TrainConfig:
     log_std_init: float = -2.0
     failure_penalty: float = 100.0
     residual: ResidualConfig = field(default_factory=ResidualConfig)
+    path: PathConfig = field(default_factory=PathConfig)
     checkpoint_every: int = 25_000
     eval_every: int = 0
     eval_episodes: int = 6
@@ -96,8 +104,8 @@ class TrainConfig:
             raise TrainingError(f"unknown method {self.method!r} (known: {', '.join(METHODS)})")
         if self.algo not in ALGORITHMS:
             raise TrainingError(f"unknown algorithm {self.algo!r} (known: {', '.join(ALGORITHMS)})")
-        if self.method == "residual" and self.algo != "ppo":
-            raise TrainingError("the residual method trains with ppo (sac: method 'scratch')")
+        if self.method in CONTROLLER_METHODS and self.algo != "ppo":
+            raise TrainingError(f"the {self.method} method trains with ppo (sac: method 'scratch')")
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "torch_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -161,7 +169,8 @@ YAML_KEYS = {"n_timesteps": "total_steps", "n_envs": "n_envs", "n_steps": "n_ste
 # the YAML's key: rl-zoo3's plain id (registered by importing waiter_env and planners) or the module form
 YAML_ENV_IDS = {"waiter_env/Waiter-v0": "scratch", ENV_IDS["scratch"]: "scratch",
                 "WaiterResidual-v0": "residual", ENV_IDS["residual"]: "residual",
-                "planners.rl_residual:WaiterResidual-v0": "residual"}  # the id before planners.rl was a package
+                "planners.rl_residual:WaiterResidual-v0": "residual",  # the id before planners.rl was a package
+                "WaiterPath-v0": "path", ENV_IDS["path"]: "path"}
 SCRATCH_WRAPPER = "planners.rl.scratch_wrapper"
 
 
@@ -171,7 +180,8 @@ def config_from_hyperparams(path: str | Path, **overrides) -> TrainConfig:
     method), with n_timesteps, n_envs, policy ("MlpPolicy"), normalize (false), n_steps,
     batch_size, n_epochs, gamma, gae_lambda, learning_rate, ent_coef, clip_range, policy_kwargs
     ("dict(log_std_init=.., net_arch=dict(pi=[..], vf=[..]))") and env_kwargs, the env's
-    constructor arguments: ``config`` (ResidualConfig's fields) for WaiterResidual-v0;
+    constructor arguments: ``config`` (ResidualConfig's fields) for WaiterResidual-v0, (PathConfig's)
+    for WaiterPath-v0;
     ``action_mode: jerk`` and ``config: {reward: {failure_penalty: ..}}`` with ``env_wrapper:
     planners.rl.scratch_wrapper`` for Waiter-v0. ``overrides``: TrainConfig fields (None: keep)."""
     import yaml
@@ -232,9 +242,9 @@ def _env_kwargs(path: Path, method: str, env_kwargs: dict) -> dict:
     """TrainConfig values of the env's constructor arguments (``config_from_hyperparams``)."""
     config = env_kwargs.pop("config", None) or {}
     values: dict = {}
-    if method == "residual":
+    if method in CONTROLLER_METHODS:
         try:
-            values["residual"] = ResidualConfig.from_dict(dict(config))
+            values[method] = (ResidualConfig if method == "residual" else PathConfig).from_dict(dict(config))
         except (TypeError, ValueError) as exc:
             raise TrainingError(f"{path}: env_kwargs: {exc}") from None
     else:

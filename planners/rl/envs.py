@@ -73,8 +73,8 @@ def make_env(scenario: str = str(PAPER_SCENARIO), config: EnvConfig | None = Non
 
 def env_kwargs(config: TrainConfig) -> dict:
     """gym.make keywords of the training env of ``config.method``."""
-    if config.method == "residual":
-        return {"scenario": config.scenario, "config": config.residual}
+    if config.method in ("residual", "path"):
+        return {"scenario": config.scenario, "config": getattr(config, config.method)}
     return {"scenario": config.scenario, "action_mode": "jerk", "config": training_env_config(config.failure_penalty)}
 
 

@@ -1,48 +1,53 @@
-"""From-scratch RL on the path (``WaiterPath-v0``): the agent commands the path acceleration and a
-tray-tilt correction, with no reference motion.
+"""From-scratch RL on the path (``WaiterPath-v0``): the agent sets how fast the motion runs and how
+far the tray leans into it, with no planned motion to follow.
 
 What the method knows (stated, as for every ``waiter bench`` row): the scenario as a user knows it,
-through the nominal model's level-tray path (``level.LevelGeometry``: the wrist q4..q6(s) that
-keeps the tray level, the tray's angular Jacobian, the joint-speed limits along s) and the nominal
-specific forces at the cups; the true mu and cup positions only as the camera and the cups' slips
-show them. It never sees the true robot; the plant runs it. No time profile is given: the agent
-decides when to speed up and when to brake.
+through the nominal model's level-tray path (``level.LevelGeometry``: the arm's q1..q3(s) and the
+level wrist, the joint-speed limits along s), the nominal model's specific forces at the cups and
+the known mu; the true robot, mu and cups only as the plant's motion and the cups' offsets show
+them.
 
-Action a in [-1, 1]^3, held for one control step (10 ms):
-  a[0]  the path acceleration asked for, s_ddot_des = sdd_max a[0]. s_ddot follows it through a
-        first-order lag (``sdd_lag_s``, jerk-limited), the way a drive's acceleration follows its
-        demand. A speed governor, as an industrial robot's speed override, keeps s_dot below the
-        joint-speed cap of the level path (``speed_limit_ratio`` of each qd_max) and below the
-        braking envelope min(sqrt(2 brake (1 - s)), end_rate (1 - s)), whose linear tail brings s
-        to 1 at rest without a switch. So any action ends at s = 1; what the agent learns is how
-        fast it may go, and where to brake itself, without a cup sliding.
-  a[1:] a tilt theta_max a[1:] about E's x and y axes, added to the physics rule's: a cup sticks
-        while |f_t| <= mu f_n for its specific force f = a - g in E (eq. 18), and leaning the tray's
-        normal toward a - g turns f_t into f_n. The rule tilts by tilt_gain (-f_y, f_x) / g of the
-        commanded level motion's mean f (half of the full alignment by default). The sum passes a
-        critically damped third-order filter (poles at -tilt_omega), fades to zero over the path's
-        last ``tilt_fade`` (a smootherstep in s, so the tray arrives level and at rest), and
-        becomes wrist offsets dq = A(s)^-1 (theta_x, theta_y, 0), A the tray's angular Jacobian.
-The commanded p = (s, level wrist(s) + dq) becomes the env's normalized jerk by the three-step
-dead-beat tracker of ``PlannedTrajectoryPolicy``.
+Action a in [-1, 1]^2, held for one control step (10 ms):
+  a[0]  the clock's rate 1 + rate_span a[0]. The path runs s = sigma(tau), sigma the rest-to-rest
+        polynomial of degree 9 (0 to 1 with its first four derivatives zero at both ends), and
+        tau_dot = rate / clock_s; the rate follows its demand through a critically damped
+        fourth-order lag. So every action ends at s = 1 at rest, and a[0] = 0 takes clock_s.
+  a[1]  the tilt gain k = tilt_gain + tilt_gain_span a[1] (through a lag of the same kind). A cup
+        sticks while |f_t| <= mu f_n for its specific force f = a - g in E (eq. 18); the tray's
+        normal leans toward (k f_x, k f_y, f_z) of the nominal mean f of the level motion at the
+        commanded path state, which at k = 1 would leave no cup any friction to need. The tray
+        turns about the wrist centre, 0.2-0.3 m from the cups, so leaning fast costs normal
+        force and the best gain is below 1 (0.65 by default).
+The tray's orientation becomes q4..q6 by the exact wrist IK (``RobotModel.wrist_angles``); the
+commanded p = (s, q4..q6) three steps on, with velocities and accelerations by central
+differences, becomes the env's normalized jerk by the three-step dead-beat tracker of
+``PlannedTrajectoryPolicy``. The lags keep d^5 s / dt^5 bounded, so the wrist's jerk is too.
 
-Observation (float32, ``OBS_SIZE`` = 22): s, s_dot / 1.5, s_ddot / sdd_max, the speed cap at s,
-s + 0.05 and s + 0.1 (/ 1.5), 1 - s, the tilt filter's (theta, theta_dot, theta_ddot) scaled by
-theta_max, omega and omega^2, the nominal specific force at the commanded state (mean over cups, x,
-y, z - g, / g), the largest stick ratio there (eq. 18 with the known mu), the largest cup offset /
-1 mm, the mean cup offset (x, y) / 1 mm, mu / 0.34 - 1 and the time / 5 s.
+Why this interface: on WaiterEnv's own jerk action PPO never finds a motion that carries the
+cups; here the zero action already does (the bench's ``rl-reference``: 100 % of the paper and
+randomized worlds tried, t_e 2.78 s), and exploration noise of 0.37 on both channels still
+succeeds, so PPO learns from successes where to run faster and how far to lean.
+
+Observation (float32, ``OBS_SIZE`` = 23): s, s_dot / 1.5, s_ddot, tau, rate - 1, rate_dot / omega,
+the joint-speed cap at s, s + 0.05 and s + 0.1 (/ 1.5), 1 - s, the gain's offset and rate, the
+target tray normal's (x, y) in the level frame, the nominal specific force at the commanded state
+(mean over cups, x, y, z - g, / g), the largest stick ratio there (eq. 18 with the known mu), the
+largest cup offset / 1 mm, the mean cup offset (x, y) / 1 mm, mu / 0.34 - 1 and the time / 5 s.
 
 Reward per step (``interface.shaped_reward``): progress ds - time_cost dt - slip_per_mm (slip
 increase / 1 mm) - stick_weight sum_i max(0, stick_i - stick_soft) + success_bonus [success] -
-failure_penalty [failure]. Training worlds: the paper's and WaiterEnv's randomized ones
-(``interface.ControllerEnv``).
+failure_penalty [failure, or no success settle_s after the clock ran out]. Training worlds: the
+paper's and WaiterEnv's randomized ones (``interface.ControllerEnv``).
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from math import comb
 
+import gymnasium as gym
 import numpy as np
+from scipy.linalg import expm
 
 from waiter_env.env.policies import chain_state, deadbeat_gain
 from waiter_env.scenario import Scenario
@@ -51,9 +56,9 @@ from waiter_env.trajectory import propagate
 from .. import PATH_ENV_ID, PATH_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
 from .interface import ControllerEnv
 from .level import G, LevelGeometry
-from .residual import MU_NOMINAL, critical_filter
+from .residual import MU_NOMINAL
 
-OBS_SIZE = 22
+OBS_SIZE = 23
 SPEED_SCALE = 1.5  # 1/s, the observation's scale of s_dot and the caps
 
 
@@ -62,39 +67,36 @@ class PathConfig:
     """The path action's ranges, the governor and the training reward (module docstring).
 
     Attributes:
-        sdd_max_1_s2: a[0] = +-1 asks for this path acceleration, 1/s^2.
-        sdd_lag_s: time constant of s_ddot's first-order lag behind its demand, s.
-        speed_gain_1_s: the governor's gain from the speed cap's excess to s_ddot, 1/s.
-        brake_1_s2: the deceleration the braking envelope plans with, 1/s^2 (below sdd_max, so
-            the lag leaves room).
-        end_rate_1_s: the envelope's linear tail, s_dot <= end_rate (1 - s): s reaches 1 as
-            exp(-end_rate t).
-        speed_limit_ratio: the speed cap keeps every joint of the level path at this fraction
-            of its qd_max.
-        theta_max_rad: a[1:] = +-1 tilts the tray by this much about E's x / y axis.
-        tilt_gain: the rule's tilt, tilt_gain (-f_y, f_x) / g (0: the tray level but for a[1:]).
-        tilt_omega: pole of the tilt's critically damped third-order filter, rad/s.
-        tilt_fade: the tilt fades to zero over this last fraction of the path.
+        clock_s: the duration of the motion at a[0] = 0, s (the clock's rate 1).
+        rate_span: a[0] = +-1 sets the clock's rate to 1 +- rate_span.
+        rate_omega: the rate follows its demand through a critically damped fourth-order lag with
+            its poles here, rad/s (so d^5 s / dt^5, which the tilt's wrist jerk follows, stays bounded).
+        speed_limit_ratio: the observation's joint-speed cap on s_dot keeps every joint of the
+            level path at this fraction of its qd_max.
+        tilt_gain: the tilt gain at a[1] = 0: the tray's normal leans toward (k f_x, k f_y, f_z)
+            of the nominal mean specific force f (1: along f, 0: level).
+        tilt_gain_span: a[1] = +-1 moves the gain by this much.
+        gain_omega: the gain follows its demand through a critically damped fourth-order lag with
+            its poles here, rad/s.
         horizon_steps: the dead-beat tracker's horizon (control steps).
         time_cost_per_s, progress, slip_per_mm, stick_soft, stick_weight, success_bonus,
         failure_penalty: the training reward (``interface.shaped_reward``).
         max_steps: control steps per training episode.
+        settle_s: an episode that has not succeeded this long after its clock ran out ends.
         paper_probability, world_pool, new_world_probability: training worlds
             (``interface.ControllerEnv``).
     """
 
-    sdd_max_1_s2: float = 1.5
-    sdd_lag_s: float = 0.03
-    speed_gain_1_s: float = 12.0
-    brake_1_s2: float = 0.6
-    end_rate_1_s: float = 4.0
+    clock_s: float = 2.8
+    rate_span: float = 0.5
+    rate_omega: float = 6.0
     speed_limit_ratio: float = 0.9
-    theta_max_rad: float = 0.35
-    tilt_gain: float = 0.5
-    tilt_omega: float = 20.0
-    tilt_fade: float = 0.02
+    tilt_gain: float = 0.65
+    tilt_gain_span: float = 0.35
+    gain_omega: float = 6.0
+    tilt_corrections: int = 0
     horizon_steps: int = 3
-    time_cost_per_s: float = 4.0
+    time_cost_per_s: float = 8.0
     progress: float = 10.0
     slip_per_mm: float = 0.25
     stick_soft: float = 1.0
@@ -102,6 +104,7 @@ class PathConfig:
     success_bonus: float = 10.0
     failure_penalty: float = 30.0
     max_steps: int = PATH_MAX_STEPS
+    settle_s: float = 0.5
     paper_probability: float = 0.3
     world_pool: int = 6
     new_world_probability: float = 0.25
@@ -116,12 +119,16 @@ class PathConfig:
         return cls(**values)
 
     def __post_init__(self):
-        for name in ("sdd_max_1_s2", "sdd_lag_s", "speed_gain_1_s", "brake_1_s2", "end_rate_1_s", "theta_max_rad",
-                     "tilt_omega", "tilt_fade", "max_steps", "world_pool"):
+        for name in ("clock_s", "rate_omega", "gain_omega", "max_steps", "world_pool", "settle_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PathConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.rate_span < 1.0:
+            raise ValueError(f"PathConfig.rate_span must be in [0, 1) (the clock never stops), got {self.rate_span}")
         if not 0.0 < self.speed_limit_ratio <= 1.0:
             raise ValueError(f"PathConfig.speed_limit_ratio must be in (0, 1], got {self.speed_limit_ratio}")
+        if not (0.0 <= self.tilt_gain - self.tilt_gain_span and self.tilt_gain + self.tilt_gain_span <= 1.2):
+            raise ValueError(f"PathConfig.tilt_gain +- tilt_gain_span must lie in [0, 1.2], got "
+                             f"{self.tilt_gain} +- {self.tilt_gain_span}")
         if self.horizon_steps < 3:
             raise ValueError(f"PathConfig.horizon_steps must be >= 3, got {self.horizon_steps}")
         for name in ("paper_probability", "new_world_probability"):
@@ -143,17 +150,54 @@ class PathGeometry(LevelGeometry):
         return float(np.interp(min(max(s, 0.0), 1.0), self.s_grid, self.speed_cap))
 
 
-def _smootherstep(x: float) -> tuple[float, float, float]:
-    """w(x) = x^3 (10 - 15 x + 6 x^2) on [0, 1] and its first two derivatives."""
-    if x <= 0.0 or x >= 1.0:
-        return (0.0 if x <= 0.0 else 1.0), 0.0, 0.0
-    return x**3 * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2, 60 * x * (1 - x) * (1 - 2 * x)
+def _critical_lag(order: int, omega: float) -> np.ndarray:
+    """(order + 1, order + 1): the continuous system (x, x', ..., x^(order-1), u) of a critically
+    damped lag of ``order`` with all poles at -omega that follows a held u with unit gain."""
+    A = np.zeros((order + 1, order + 1))
+    A[np.arange(order - 1), np.arange(1, order)] = 1.0
+    A[order - 1, :order] = [-comb(order, k) * omega ** (order - k) for k in range(order)]
+    A[order - 1, order] = omega**order
+    return A
+
+
+def _discrete(A: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretization (A_d, B_d) of the system ``A`` whose last state is the held input."""
+    E = expm(A * dt)
+    return E[:-1, :-1], E[:-1, -1]
+
+
+def _clock_chain(omega: float, dt: float, clock_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A_d (5, 5), B_d (5,)) of the clock (tau, its rate and the rate's three derivatives):
+    tau_dot = rate / clock_s, and the rate follows a held demand through a critically damped
+    fourth-order lag."""
+    A = np.zeros((6, 6))
+    A[0, 1] = 1.0 / clock_s
+    A[1:, 1:] = _critical_lag(4, omega)
+    return _discrete(A, dt)
+
+
+def _rest_to_rest(tau: float) -> tuple[float, float, float]:
+    """sigma(tau) = 126 t^5 - 420 t^6 + 540 t^7 - 315 t^8 + 70 t^9 and its first two derivatives:
+    0 to 1 with its first four derivatives zero at both ends."""
+    t = min(max(tau, 0.0), 1.0)
+    return (t**5 * (126 + t * (-420 + t * (540 + t * (-315 + 70 * t)))),
+            630 * t**4 * (1 - t) ** 4, 2520 * t**3 * (1 - t) ** 3 * (1 - 2 * t))
+
+
+def _aligned_rotation(f: np.ndarray, gain: float) -> np.ndarray:
+    """Rx(theta_x) Ry(theta_y) (3, 3): the rotation of the level tray whose normal points along
+    (gain f_x, gain f_y, f_z) (gain 1: along the specific force f, where no cup needs friction)."""
+    n = np.array([gain * f[0], gain * f[1], max(f[2], 1e-6)])
+    tx, ty = np.arctan2(-n[1], n[2]), np.arctan2(n[0], np.hypot(n[1], n[2]))
+    cx, sx, cy, sy = np.cos(tx), np.sin(tx), np.cos(ty), np.sin(ty)
+    return np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]]) @ np.array(
+        [[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
 
 
 class PathController:
-    """Turns the path action into WaiterEnv's normalized jerk; keeps the commanded path state and the
-    tilt filter (module docstring). Works from WaiterEnv's raw observation alone, so the training
-    env and a trained policy in the bench run the very same code."""
+    """Turns the path action into WaiterEnv's normalized jerk; keeps the commanded path chain and
+    the tilt gain's filter (module docstring). Works from WaiterEnv's raw observation alone, so the
+    training env and a trained policy in the bench run the very same code."""
 
     def __init__(self, geometry: PathGeometry, control_dt_s: float, config: PathConfig | dict | None = None,
                  obs_slices: dict | None = None):
@@ -162,72 +206,82 @@ class PathController:
         self.dt = float(control_dt_s)
         self.H = self.cfg.horizon_steps
         self._gain = deadbeat_gain(self.dt, self.H)
-        self._Ad, self._Bd = critical_filter(3, self.cfg.tilt_omega, self.dt)
-        self._AdH = np.linalg.matrix_power(self._Ad, self.H)
-        self._BdH = sum(np.linalg.matrix_power(self._Ad, k) @ self._Bd for k in range(self.H))
+        self._Az, self._Bz = _clock_chain(self.cfg.rate_omega, self.dt, self.cfg.clock_s)
+        self._Ag, self._Bg = _discrete(_critical_lag(4, self.cfg.gain_omega), self.dt)
         self.cups = (obs_slices or {}).get("cups")
         self.reset()
 
     def reset(self) -> None:
-        self.p = np.zeros(3)  # the commanded s, s_dot, s_ddot
-        self.theta = np.zeros((3, 2))  # rows: angle, rate, acceleration; columns: about x, y
+        self.z = np.array([0.0, 1.0, 0.0, 0.0, 0.0])  # the clock: tau, the rate and its derivatives
+        self.g = np.array([self.cfg.tilt_gain, 0.0, 0.0, 0.0])  # the tilt gain and its three rates
+        self.tilt = np.zeros(2)  # the target tray normal's x, y in the level frame
+
+    def path_state(self, z: np.ndarray | None = None) -> np.ndarray:
+        """(s, s_dot, s_ddot) of the clock state z (default: the current one)."""
+        tau, rate, rate_dot = (self.z if z is None else z)[:3]
+        if tau >= 1.0:
+            return np.array([1.0, 0.0, 0.0])
+        sig, sig1, sig2 = _rest_to_rest(tau)
+        tau_d, tau_dd = rate / self.cfg.clock_s, rate_dot / self.cfg.clock_s
+        return np.array([sig, sig1 * tau_d, sig2 * tau_d * tau_d + sig1 * tau_dd])
 
     def speed_cap(self, s: float) -> float:
-        """The governor's bound on s_dot at s: the joint-speed cap and the braking envelope."""
-        c, rest = self.cfg, max(1.0 - s, 0.0)
-        return min(self.geo.joint_speed_cap(s), float(np.sqrt(2 * c.brake_1_s2 * rest)), c.end_rate_1_s * rest)
+        """The level path's joint-speed cap on s_dot at s (observed, not enforced)."""
+        return self.geo.joint_speed_cap(s)
 
-    def _demand(self, a0: float, p: np.ndarray) -> float:
-        """s_ddot asked for at path state p: the action, under the governor."""
-        c, (s, sd, _) = self.cfg, p
-        demand = min(a0 * c.sdd_max_1_s2, c.speed_gain_1_s * (self.speed_cap(s) - sd))
-        return float(np.clip(demand, -c.sdd_max_1_s2, c.sdd_max_1_s2))
+    def _advance(self, z: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The clock and the tilt gain one control step on, the action held."""
+        c = self.cfg
+        z = self._Az @ z + self._Bz * (1.0 + c.rate_span * a[0])
+        return z, self._Ag @ g + self._Bg * (c.tilt_gain + c.tilt_gain_span * a[1])
 
-    def _advance(self, p: np.ndarray, a0: float) -> np.ndarray:
-        """The path state one control step on (constant jerk over the step)."""
-        jerk_max = self.geo.jerk_max[0]
-        j = float(np.clip((self._demand(a0, p) - p[2]) / self.cfg.sdd_lag_s, -jerk_max, jerk_max))
-        s, sd, sdd = p
-        h = self.dt
-        return np.array([s + sd * h + sdd * h * h / 2 + j * h**3 / 6, sd + sdd * h + j * h * h / 2, sdd + j * h])
-
-    def _level_force(self, p: np.ndarray) -> np.ndarray:
-        """The nominal mean specific force at the cups (3,) / g of the level motion at path state p."""
-        s, sd, sdd = p
+    def _level_joints(self, z: np.ndarray):
+        s, sd, sdd = self.path_state(z)
         q_l, q1, q2, _ = self.geo.level(s)
-        x = np.concatenate([[s], q_l[3:], [sd], q1[3:] * sd, [sdd], q2[3:] * sd * sd + q1[3:] * sdd])
-        return self.geo.model.cup_specific_forces(*self.geo.commanded_joints(x)).mean(axis=0) / G
+        return q_l, q1 * sd, q2 * sd * sd + q1 * sdd
 
-    def _faded(self, theta: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The commanded tilt (3, 2): w(s) theta with its time derivatives (the fade of ``tilt_fade``)."""
-        s, sd, sdd = p
-        w, ws, wss = _smootherstep((1.0 - s) / self.cfg.tilt_fade)
-        ws, wss = -ws / self.cfg.tilt_fade, wss / self.cfg.tilt_fade**2  # d/ds of w((1 - s) / fade)
-        w1, w2 = ws * sd, wss * sd * sd + ws * sdd  # dw/dt, d2w/dt2
-        th, th1, th2 = theta
-        return np.array([w * th, w1 * th + w * th1, w2 * th + 2 * w1 * th1 + w * th2])
+    def _wrists(self, states, near: np.ndarray, R_corr: np.ndarray) -> list[np.ndarray]:
+        """q4..q6 (3,) at each (clock, gain) state: the tray tilted toward the level motion's mean
+        specific force f by the state's gain (``_aligned_rotation``), then by R_corr."""
+        out = []
+        for z, g in states:
+            q, qd, qdd = self._level_joints(z)
+            R = _aligned_rotation(self.geo.model.cup_specific_forces(q, qd, qdd).mean(axis=0), float(g[0]))
+            c, s = np.cos(q[0]), np.sin(q[0])
+            R_level = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            near = self.geo.model.wrist_angles(q[:3], R_level @ R @ R_corr, near=near)
+            out.append(near)
+            self.tilt = (R @ R_corr)[:2, 2]  # the last state's tray normal (x, y) in the level frame
+        return out
+
+    def _stencil_target(self, states, wrists) -> tuple[np.ndarray, tuple]:
+        """The chain target (12,) at the middle of three states one step apart (central
+        differences of the wrist), and the nominal joints (q, qd, qdd) it commands."""
+        (wm, w0, wp), h = wrists, self.dt
+        p = self.path_state(states[1][0])
+        target = np.concatenate([[p[0]], w0, [p[1]], (wp - wm) / (2 * h), [p[2]], (wp - 2 * w0 + wm) / h**2])
+        return target, self.geo.commanded_joints(target)
 
     def command(self, action, obs: np.ndarray) -> np.ndarray:
-        """Normalized jerk (4,) for this step; advances the path state and the tilt filter by one step."""
+        """Normalized jerk (4,) for this step; advances the clock and the gain by one step.
+
+        The tilt of the level motion's force leaves out what the tilting itself does to the cups
+        (the tray turns about the wrist centre, 0.2-0.3 m from them), so the tilt is corrected
+        once by the alignment of the tilted motion's own force at the target."""
         a = np.clip(np.asarray(action, float).reshape(-1), -1.0, 1.0)
         x = chain_state(np.asarray(obs, float))
-        nxt = self._advance(self.p, a[0])
-        ahead = nxt
-        for _ in range(self.H - 1):
-            ahead = self._advance(ahead, a[0])
-        f = self._level_force(ahead)  # the rule leans toward where the motion is going
-        theta_des = self.cfg.theta_max_rad * a[1:3] + self.cfg.tilt_gain * np.array([-f[1], f[0]])
-        theta_h = self._faded(self._AdH @ self.theta + np.outer(self._BdH, theta_des), ahead)
-        s, sd, sdd = ahead
-        q_l, q1, q2, M = self.geo.level(s)
-        wrist = q_l[3:] + M @ theta_h[0]
-        wrist_d = q1[3:] * sd + M @ theta_h[1]
-        wrist_dd = q2[3:] * sd * sd + q1[3:] * sdd + M @ theta_h[2]
-        target = np.concatenate([[s], wrist, [sd], wrist_d, [sdd], wrist_dd])
+        states = [self._advance(self.z, self.g, a)]
+        for _ in range(self.H):  # the dead-beat target H steps on, and one more for its derivatives
+            states.append(self._advance(*states[-1], a))
+        stencil, R_corr = states[-3:], np.eye(3)
+        for _ in range(1 + self.cfg.tilt_corrections):
+            target, joints = self._stencil_target(stencil, self._wrists(stencil, x[1:4], R_corr))
+            f = self.geo.model.cup_specific_forces(*joints).mean(axis=0)
+            R_corr = R_corr @ _aligned_rotation(f, float(stencil[1][1][0]))
         free = propagate(x, np.zeros(4), self.H * self.dt)
         u = self._gain @ (target - free).reshape(3, 4)
-        self.p = nxt
-        self.theta = self._Ad @ self.theta + np.outer(self._Bd, theta_des)
+        self.z, self.g = states[0]
+        self._target_force = f
         return np.clip(u / self.geo.jerk_max, -1.0, 1.0).astype(np.float32)
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
@@ -240,15 +294,16 @@ class PathController:
         slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
         fm = f.mean(axis=0) / G
         c = self.cfg
-        th = self.theta / np.array([[c.theta_max_rad], [c.theta_max_rad * c.tilt_omega],
-                                    [c.theta_max_rad * c.tilt_omega**2]])
-        s, sd, sdd = self.p
+        s, sd, sdd = self.path_state()
+        tau, rate, rate_d = self.z[:3]
         caps = [self.speed_cap(s + ds) / SPEED_SCALE for ds in (0.0, 0.05, 0.1)]
-        out = np.concatenate([[s, sd / SPEED_SCALE, sdd / c.sdd_max_1_s2], caps, [1.0 - s], th.ravel(),
+        out = np.concatenate([[s, sd / SPEED_SCALE, sdd, min(tau, 1.0), rate - 1.0, rate_d / c.rate_omega],
+                              caps, [1.0 - s, self.g[0] - c.tilt_gain, self.g[1] / c.gain_omega], self.tilt,
                               [fm[0], fm[1], fm[2] - 1.0], [min(stick, 3.0), min(slip / 1e-3, 10.0)],
                               np.clip(offsets.mean(axis=0) / 1e-3, -10, 10),
                               [self.geo.mu / MU_NOMINAL - 1.0, obs[-1] / 5.0]])
         return out.astype(np.float32)
+
 
 
 class WaiterPathEnv(ControllerEnv):
@@ -264,6 +319,7 @@ class WaiterPathEnv(ControllerEnv):
                  families: tuple[str, ...] = ("paper", "randomized"), render_mode: str | None = None):
         self.cfg = PathConfig.from_dict(config) if isinstance(config, dict) else (config or PathConfig())
         super().__init__(scenario, families, render_mode, OBS_SIZE)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _build(self, known: Scenario) -> PathGeometry:
         return PathGeometry(known, self.cfg.speed_limit_ratio)
@@ -273,3 +329,53 @@ class WaiterPathEnv(ControllerEnv):
 
     def _reset_options(self, geometry: PathGeometry) -> dict:
         return {"wrist0_rad": geometry.wrist0}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._settling = 0
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        """ControllerEnv's step; and once the clock has run out, ``settle_s`` without success ends
+        the episode as a failure (a cup moved more than success allows, and no action can undo it)."""
+        obs, r, term, trunc, info = super().step(action)
+        self._settling += self.controller.z[0] >= 1.0
+        if not (term or trunc) and self._settling * self.dt > self.cfg.settle_s:
+            r -= self.cfg.failure_penalty
+            trunc = True
+        return obs, r, term, trunc, info
+
+
+class PathPolicy:
+    """A trained path model as a ``waiter_env.env.protocols.Policy`` for WaiterEnv (jerk mode);
+    ``model`` None plays the zero action, the interface's reference (the bench's ``rl-reference``).
+
+    Args:
+        env: the WaiterEnv it acts in.
+        model: the SB3 model (or None).
+        known: the Scenario as the method knows it (its level path and nominal model).
+        config: the PathConfig it was trained with.
+        deterministic: act with the mean action.
+    """
+
+    def __init__(self, env, model, known: Scenario, config: PathConfig | dict | None = None,
+                 deterministic: bool = True):
+        env = env.unwrapped
+        cfg = PathConfig.from_dict(config) if isinstance(config, dict) else (config or PathConfig())
+        self.model, self.deterministic = model, deterministic
+        self.geometry = PathGeometry(known, cfg.speed_limit_ratio)
+        self.controller = PathController(self.geometry, env.control_dt_s, cfg, env.obs_slices())
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool | None = None):
+        """SB3's ``predict`` on the raw WaiterEnv observation: (normalized jerk, None)."""
+        return self.act(obs), None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if float(np.asarray(obs)[-1]) == 0.0:  # a new episode: t = 0
+            self.controller.reset()
+        if self.model is None:
+            return self.controller.command(np.zeros(2), obs)
+        a, _ = self.model.predict(self.controller.observation(obs), deterministic=self.deterministic)
+        return self.controller.command(a, obs)
+
+    def reset_options(self) -> dict:
+        return {"wrist0_rad": self.geometry.wrist0.copy()}

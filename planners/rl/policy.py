@@ -75,6 +75,24 @@ class RLPolicy:
         return self.predict(obs)[0]
 
 
+def path_policy(env, known, path: str | Path | None = None, model=None):
+    """The from-scratch path policy (``planners.rl.path.PathPolicy``) for one known world.
+
+    Args:
+        env: the WaiterEnv it acts in.
+        known: the Scenario as the method knows it.
+        path: the policy zip (default: the shipped path PPO); its sidecar gives the config.
+        model: an already loaded model of ``path``; None plays the zero action (the reference).
+    """
+    from .path import PathPolicy
+
+    path = Path(path) if path is not None else SHIPPED_POLICY
+    meta = load_meta(path)
+    if meta.get("method") != "path":
+        raise TrainingError(f"{path}: a {meta.get('method')!r} policy, not a path one")
+    return PathPolicy(env, model, known, meta.get("path_config", {}))
+
+
 def residual_policy(env, known, path: str | Path | None = None, model=None, trajectory=None):
     """The residual policy (``planners.rl.residual.ResidualPolicy``) for one known world.
 

@@ -61,8 +61,8 @@ def tensorboard_folder(folder: str | None) -> str | None:
 def policy_meta(config: TrainConfig) -> dict:
     """The sidecar of a policy zip: what ``load_model`` and the bench need to use it."""
     meta = {"algo": config.algo, "method": config.method, "env_id": config.env_id, "seed": config.seed}
-    if config.method == "residual":
-        meta["residual_config"] = asdict(config.residual)
+    if config.method in ("residual", "path"):
+        meta[f"{config.method}_config"] = asdict(getattr(config, config.method))
     return meta
 
 
@@ -207,7 +207,7 @@ def evaluate(model, config: TrainConfig, episodes: int, seed: int) -> dict:
 
 def write_outputs(result: TrainResult, config: TrainConfig, out: Path) -> None:
     """Policy zip + sidecar, curve.png and train.json into ``out``."""
-    name = "residual_ppo_waiter" if config.method == "residual" else f"{config.algo}_waiter"
+    name = {"residual": "residual_ppo_waiter", "path": "path_ppo_waiter"}.get(config.method, f"{config.algo}_waiter")
     meta = {**policy_meta(config), "steps": int(result.model.num_timesteps), "wall_s": result.wall_s}
     result.policy_path = save_model(result.model, out / f"{name}.zip", meta)
     png = out / "curve.png"

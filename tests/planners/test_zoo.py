@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from planners.rl import SHIPPED_HYPERPARAMS, SHIPPED_SCRATCH_HYPERPARAMS, config_from_hyperparams
+from planners.rl import (SHIPPED_HYPERPARAMS, SHIPPED_PATH_HYPERPARAMS, SHIPPED_SCRATCH_HYPERPARAMS,
+                         config_from_hyperparams)
 
 PACKAGES = ("--gym-packages", "waiter_env", "planners")
 
@@ -20,6 +21,7 @@ def zoo(module, *args, cwd):
 
 
 @pytest.mark.parametrize("env_id, yml, method", [("WaiterResidual-v0", SHIPPED_HYPERPARAMS, "residual"),
+                                                 ("WaiterPath-v0", SHIPPED_PATH_HYPERPARAMS, "path"),
                                                  ("waiter_env/Waiter-v0", SHIPPED_SCRATCH_HYPERPARAMS, "scratch")])
 def test_rl_zoo3_trains_each_shipped_yaml_and_enjoy_replays_it(tmp_path, env_id, yml, method):
     assert config_from_hyperparams(yml).method == method  # the same file for waiter train
