@@ -8,7 +8,7 @@
 WaiterPath-v0:
   policy: 'MlpPolicy'
   n_envs: 2
-  n_timesteps: !!float 2e5
+  n_timesteps: !!float 2.5e5
   normalize: false
   n_steps: 1024
   batch_size: 256

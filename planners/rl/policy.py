@@ -8,7 +8,8 @@ import numpy as np
 
 from waiter_env.env.waiter import WaiterEnv
 
-from .config import ALGORITHMS, METHODS, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY, TrainingError, require_rl
+from .config import (ALGORITHMS, METHODS, SHIPPED_JERK_POLICY, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY, TrainingError,
+                     require_rl)
 from .envs import observation_scale
 from .residual import ResidualConfig
 from .training import sidecar_path
@@ -27,7 +28,7 @@ def load_meta(path: str | Path) -> dict:
 
 
 def load_model(path: str | Path | None = None):
-    """Load the SB3 model of a policy zip (default: the shipped from-scratch PPO) on the CPU, with
+    """Load the SB3 model of a policy zip (default: the shipped from-scratch path PPO) on the CPU, with
     the algorithm its sidecar names."""
     require_rl("the RL policy")
     from stable_baselines3 import PPO, SAC
@@ -52,12 +53,13 @@ class RLPolicy:
 
     Args:
         env: the WaiterEnv it acts in (for the observation scales).
-        model: an SB3 model, or a path to its zip (default: the shipped from-scratch PPO).
+        model: an SB3 model, or a path to its zip (default: the shipped PPO on the jerk action).
         deterministic: act with the mean action.
     """
 
     def __init__(self, env: WaiterEnv, model=None, deterministic: bool = True):
-        self.model = load_model(model) if model is None or isinstance(model, (str, Path)) else model
+        self.model = load_model(SHIPPED_JERK_POLICY if model is None else model) \
+            if model is None or isinstance(model, (str, Path)) else model
         self.scale = observation_scale(env.unwrapped)
         if self.model.observation_space.shape != self.scale.shape:
             raise TrainingError(f"the policy expects observations of shape {self.model.observation_space.shape}, "

@@ -13,7 +13,7 @@ import pytest
 
 import waiter_env
 from waiter_env.env.policies import PlannedTrajectoryPolicy
-from planners.rl import (ENV_IDS, SHIPPED_HYPERPARAMS, SHIPPED_POLICY, SHIPPED_RESIDUAL_POLICY,
+from planners.rl import (ENV_IDS, SHIPPED_HYPERPARAMS, SHIPPED_JERK_POLICY, SHIPPED_RESIDUAL_POLICY,
                          SHIPPED_SCRATCH_HYPERPARAMS, RLPolicy,
                          TrainConfig, TrainingError, build_model, config_from_hyperparams, evaluate, load_meta,
                          load_model, make_env, residual_policy, save_model, tensorboard_folder, train, vector_env)
@@ -233,7 +233,7 @@ def test_hyperparams_yaml_gives_the_shipped_config_and_flags_override():
 
 def test_the_scratch_yaml_gives_the_shipped_scratch_policys_config():
     cfg = config_from_hyperparams(SHIPPED_SCRATCH_HYPERPARAMS)
-    assert cfg.method == load_meta(SHIPPED_POLICY)["method"] == "scratch"
+    assert cfg.method == load_meta(SHIPPED_JERK_POLICY)["method"] == "scratch"
     assert (cfg.total_steps, cfg.n_envs, cfg.failure_penalty, cfg.log_std_init) == (100_000, 2, 100.0, -2.0)
 
 
@@ -329,7 +329,7 @@ def test_scaled_observation_of_the_scratch_method_is_of_order_one():
 
 
 def test_shipped_scratch_policy_loads_and_acts_deterministically():
-    assert SHIPPED_POLICY.stat().st_size < 1_000_000 and load_meta(SHIPPED_POLICY)["method"] == "scratch"
+    assert SHIPPED_JERK_POLICY.stat().st_size < 1_000_000 and load_meta(SHIPPED_JERK_POLICY)["method"] == "scratch"
     env = gym.make(PAPER_ENV)
     try:
         policy = RLPolicy(env.unwrapped)
