@@ -88,7 +88,7 @@ assert matplotlib.get_backend() == "svg", "plotting changed the backend"
 @pytest.mark.parametrize("argv, hint", [(["train", "--steps", "10"], None),
                                         (["bench", "--episodes", "1"],
                                          "--methods planner,planner-robust,oracle,mpc,toppra,"
-                                         "rl-residual-reference,naive")])
+                                         "rl-reference,rl-residual-reference,naive")])
 def test_rl_commands_without_torch_name_the_extra(argv, hint):
     code = ("import sys; sys.modules['torch'] = None\n"
             f"import waiter_cli; sys.exit(waiter_cli.main({argv!r}))")

@@ -27,15 +27,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per method and scenario family (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the randomized scenarios (default 0)")
     p.add_argument("--policy", type=Path, default=None,
-                   help="the rl method's policy zip (default: the shipped from-scratch PPO)")
+                   help="the rl and rl-reference methods' policy zip (default: the shipped from-scratch PPO on "
+                        "WaiterPath-v0)")
     p.add_argument("--residual-policy", type=Path, default=None,
                    help="the rl-residual method's policy zip (default: the shipped residual PPO)")
     add_scenario_option(p, "nominal scenario")
     p.add_argument("--families", default="paper,randomized",
                    help="comma-separated scenario families: paper, randomized, uncertain (default paper,randomized)")
     p.add_argument("--methods", default=None,
-                   help="comma-separated subset of planner,planner-robust,oracle,mpc,toppra,rl,rl-residual,"
-                        "rl-residual-reference,naive (default all)")
+                   help="comma-separated subset of planner,planner-robust,oracle,mpc,toppra,rl,rl-reference,"
+                        "rl-residual,rl-residual-reference,naive (default all)")
     add_ray_arguments(p, "each episode")
     p.set_defaults(func=cmd_bench)
 

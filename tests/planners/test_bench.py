@@ -44,6 +44,15 @@ def test_the_residual_reference_row_plays_the_residual_controller_at_zero_action
     assert reference["t_e_mean_s"] != row["rl-residual"]["t_e_mean_s"]
 
 
+def test_the_rl_rows_play_the_path_interface_and_the_trained_policy_is_faster_than_its_reference(tiny_bench):
+    """rl-reference: WaiterPath-v0's zero action (the rest-to-rest clock at its 2.8 s, the tilt rule);
+    rl: the shipped PPO on the same interface carries the cups in less time (planners.rl.path)."""
+    row = {r["method"]: r for r in tiny_bench[0].rows}
+    reference, trained = row["rl-reference"], row["rl"]
+    assert reference["success_rate"] == 1.0 and 2.6 <= reference["t_e_mean_s"] <= 2.9
+    assert trained["success_rate"] == 1.0 and trained["t_e_mean_s"] < reference["t_e_mean_s"] - 0.1
+
+
 def test_time_optimal_beats_level_tray_beats_naive(tiny_bench):
     report, _ = tiny_bench
     row = {r["method"]: r for r in report.rows}

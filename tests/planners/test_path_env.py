@@ -101,3 +101,21 @@ def test_exploration_noise_still_carries_the_cups(paper_env):
 def test_bad_path_configs_are_one_line_errors(changes, match):
     with pytest.raises(ValueError, match=match):
         PathConfig.from_dict(changes)
+
+
+def test_gymnasiums_wrappers_and_an_async_vector_env_on_the_id():
+    env = gym.wrappers.TimeAwareObservation(gym.make(PATH_ENV_ID, families=("paper",), max_episode_steps=3))
+    try:
+        env.reset(seed=0)
+        for k in range(3):
+            obs, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+            assert obs[-1] == k + 1 and not term and trunc == (k == 2)
+    finally:
+        env.close()
+    venv = gym.make_vec(PATH_ENV_ID, num_envs=2, vectorization_mode="async", families=("paper",))
+    try:
+        obs, _ = venv.reset(seed=5)
+        obs, rewards, term, trunc, _ = venv.step(np.zeros((2, 2), np.float32))
+        assert obs.shape == (2, 23) and not (term.any() or trunc.any())
+    finally:
+        venv.close()
