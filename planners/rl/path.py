@@ -32,7 +32,9 @@ Observation (float32, ``OBS_SIZE`` = 23): s, s_dot / 1.5, s_ddot, tau, rate - 1,
 the joint-speed cap at s, s + 0.05 and s + 0.1 (/ 1.5), 1 - s, the gain's offset and rate, the
 target tray normal's (x, y) in the level frame, the nominal specific force at the commanded state
 (mean over cups, x, y, z - g, / g), the largest stick ratio there (eq. 18 with the known mu), the
-largest cup offset / 1 mm, the mean cup offset (x, y) / 1 mm, mu / 0.34 - 1 and the time / 5 s.
+largest cup slip / 1 mm, the mean cup slip (x, y) / 1 mm, the known mu / 0.34 - 1 and the time /
+5 s. A cup's slip is its measured offset in E minus the one at the episode's first observation:
+what a cell senses of a cup placed by hand, whose true point it is not told.
 
 Reward per step (``interface.shaped_reward``): progress ds - time_cost dt - slip_per_mm (slip
 increase / 1 mm) - stick_weight sum_i max(0, stick_i - stick_soft) + success_bonus [success] -
@@ -215,6 +217,7 @@ class PathController:
         self.z = np.array([0.0, 1.0, 0.0, 0.0, 0.0])  # the clock: tau, the rate and its derivatives
         self.g = np.array([self.cfg.tilt_gain, 0.0, 0.0, 0.0])  # the tilt gain and its three rates
         self.tilt = np.zeros(2)  # the target tray normal's x, y in the level frame
+        self._offsets0 = None  # the cups' offsets at the episode's first observation
 
     def path_state(self, z: np.ndarray | None = None) -> np.ndarray:
         """(s, s_dot, s_ddot) of the clock state z (default: the current one)."""
@@ -291,6 +294,9 @@ class PathController:
         f = self.geo.model.cup_specific_forces(*self.geo.commanded_joints(x))
         stick = float(np.max(self.geo.known.cups.stick_ratios(f, self.geo.mu)))
         offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
+        if self._offsets0 is None:
+            self._offsets0 = offsets.copy()
+        offsets = offsets - self._offsets0
         slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
         fm = f.mean(axis=0) / G
         c = self.cfg
