@@ -55,11 +55,12 @@ def play(env: WaiterPathEnv, model, episodes: int) -> tuple[float, float]:
 def plot(curve: dict, path: Path) -> None:
     fig = new_figure((9, 3.6))
     ax_s, ax_t = fig.subplots(1, 2)
+    ref = curve["reference"]
     for run, points in curve["runs"].items():
-        steps = [p["steps"] for p in points]
-        ax_s.plot(steps, [100 * p["success"] for p in points], ".-", alpha=0.6, label=run)
-        ax_t.plot(steps, [p["t_e_s"] for p in points], ".-", alpha=0.6, label=run)
-    ax_t.axhline(curve["reference"]["t_e_s"], color="0.4", ls=":", label="zero action (rl-reference)")
+        steps = [0] + [p["steps"] for p in points]  # 0 steps: the zero action
+        ax_s.plot(steps, [100 * ref["success"]] + [100 * p["success"] for p in points], ".-", alpha=0.6, label=run)
+        ax_t.plot(steps, [ref["t_e_s"]] + [p["t_e_s"] for p in points], ".-", alpha=0.6, label=run)
+    ax_t.axhline(ref["t_e_s"], color="0.4", ls=":", label="zero action (rl-reference)")
     ax_s.set_ylabel("success (%)")
     ax_t.set_ylabel("mean t_e of the successes (s)")
     for ax in (ax_s, ax_t):
