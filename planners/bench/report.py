@@ -63,8 +63,8 @@ KNEW = {  # what each method is told, beside what the env observes (docs/env.md)
     "oracle": "the cups' true mu, points, mass and fill, open loop",
     "toppra": "the known scenario at the low end of its mu range, open loop",
     "mpc": "the known scenario and its ranges, then what the env observes: it re-plans from the measured state",
-    "rl": "the known scenario's level path, nominal model and mu, then what the env observes (path and joint "
-          "state, each cup's offset on the tray)",
+    "rl": "the known scenario's level path, nominal model and mu, then what the env observes (the path "
+          "state, each cup's slip since the start)",
     "rl-reference": "rl's interface alone (its action held at zero: the rest-to-rest clock and the tilt rule), "
                     "open loop",
     "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu",

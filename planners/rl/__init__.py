@@ -1,7 +1,7 @@
-"""Reinforcement learning on WaiterEnv with stable-baselines3: residual RL (the method that
-succeeds) and the from-scratch baseline.
+"""Reinforcement learning on WaiterEnv with stable-baselines3: residual RL on TOPP-RA's motion, and
+from scratch on the path or on the env's own jerk action.
 
-Two methods (``TrainConfig.method``):
+Three methods (``TrainConfig.method``):
 
 ``"residual"`` (default, ``planners.rl.residual``): PPO learns bounded corrections to a reference
     motion, TOPP-RA's level-tray timing plus one physics rule for the tilt. Its action is the
@@ -21,10 +21,14 @@ Two methods (``TrainConfig.method``):
     spend the cores on stepping, where SAC's gradient step per env step would make the learner
     the bottleneck. Domain randomization (the bench's randomized family) replaces a speed
     curriculum: the reference starts at TOPP-RA's speed already.
+``"path"`` (``planners.rl.path``, the bench's ``rl``): PPO from scratch on ``WaiterPath-v0``,
+    whose action is the rate of a rest-to-rest clock along the path and the tray's lean toward
+    the level motion's specific force. No planned motion; its zero action already carries the
+    cups (slowly), so PPO learns from successes where it may run faster.
 ``"scratch"``: PPO (or SAC) on WaiterEnv's own jerk action and reward with a failure penalty of
     100, observations divided by fixed scales from the scenario's limits (``observation_scale``).
-    Kept as a second row because it shows what the residual's reference buys: the shipped one
-    (100k steps) moves the tray and slides a cup off within half a second.
+    Kept because it shows what an interface buys: the shipped one (100k steps) moves the tray and
+    slides a cup off within half a second.
 
 Training runs the envs in ``SubprocVecEnv`` workers (start method "forkserver": PyBullet is not
 fork-safe; the ids are of the ``"module:env_id"`` form, so a fresh worker imports the package that
@@ -39,7 +43,10 @@ Modules:
   envs      the training and evaluation envs (SB3's ``make_vec_env``), the scratch observation scale
   training  ``train``: the model, the callbacks, the final evaluation, ``train.json``, the curve
   policy    trained policies: ``load_model``, ``RLPolicy``, ``residual_policy``
+  interface ``ControllerEnv``, the base of the envs that act through a controller
+  level     the level-tray path of a known world
   residual  the residual env ``WaiterResidual-v0`` and its controller
+  path      the from-scratch env ``WaiterPath-v0``, its controller and ``PathPolicy``
   cli       ``waiter train``
   zoo       rl-zoo3's scripts with the project's ids registered (``python -m planners.rl.zoo``)
 
