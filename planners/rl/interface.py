@@ -13,7 +13,7 @@ import numpy as np
 
 from waiter_env.scenario import PAPER_SCENARIO, load_scenario
 
-FAMILIES = ("paper", "randomized")
+FAMILIES = ("paper", "randomized", "uncertain")
 
 
 def shaped_reward(cfg, ds: float, dt: float, slip_increase_m: np.ndarray, stick: np.ndarray, success: bool,
@@ -31,11 +31,20 @@ class ControllerEnv(gym.Env):
     """The base of the controller interfaces over WaiterEnv's worlds (module docstring).
 
     One WaiterEnv (``"waiter_env:waiter_env/Waiter-v0"``, jerk mode) whose world changes per
-    episode through ``reset(options={"world": ...})``: the paper's (the scenario's own [truth]) or
-    a draw of WaiterEnv's domain randomization (``RandomizeConfig``, the bench's randomized
-    family), drawn from a generator of its own seeded from the reset's seed, so the worlds are not
-    the bench's. A pool of ``cfg.world_pool`` randomized worlds is kept and refreshed
-    (``cfg.new_world_probability``), since a world's precomputed object takes a while.
+    episode through ``reset(options={"world": ...})``, drawn from a generator of its own seeded
+    from the reset's seed, so the worlds are not the bench's. The families:
+      paper: the scenario's own world ([truth]); with probability ``cfg.paper_probability`` when
+        other families are in, which share the rest equally;
+      randomized: a draw of WaiterEnv's domain randomization (``RandomizeConfig``, the bench's
+        randomized family: mu and the cup points told to the controller). A pool of
+        ``cfg.world_pool`` of them is kept and refreshed (``cfg.new_world_probability``), since a
+        world's precomputed object takes a while;
+      uncertain: the bench's uncertain family, a fresh draw every episode: the cups' truth (mu,
+        mass, points, fill) from the scenario's ``[uncertainty]`` and a random true robot, in the
+        bench's order (``draw_variants``). The controller is built from the nominal scenario,
+        the belief, exactly as the bench's ``rl-residual`` row builds it (its reference is
+        TOPP-RA's for the nominal mu, not ``lowest_mu``), so it is the paper's object; the truth
+        reaches the plant alone (``World.plant``).
 
     Subclasses give ``_build(known)`` (the world's object), ``_controller(obj)`` and
     ``_reset_options(obj)``, and set ``cfg`` before calling ``__init__``.
@@ -52,10 +61,13 @@ class ControllerEnv(gym.Env):
         self.render_mode = render_mode
         unknown = sorted(set(families) - set(FAMILIES))
         if unknown or not families:
-            raise ValueError(f"unknown world family {unknown[0] if unknown else '(none)'!r} (known: paper, randomized)")
+            raise ValueError(f"unknown world family {unknown[0] if unknown else '(none)'!r} "
+                             f"(known: {', '.join(FAMILIES)})")
         self.families = tuple(families)
         scenario = str(scenario or PAPER_SCENARIO)
         self.nominal = load_scenario(scenario)
+        if "uncertain" in self.families and self.nominal.uncertainty.is_empty:
+            raise ValueError(f"world family 'uncertain' needs an [uncertainty] section in {scenario}")
         self.env = gym.make("waiter_env:waiter_env/Waiter-v0", scenario=scenario, action_mode="jerk",
                             render_mode=render_mode, config=EnvConfig(max_episode_s=self.cfg.max_steps * 0.01),
                             max_episode_steps=-1)  # it truncates itself at max_steps
@@ -69,14 +81,12 @@ class ControllerEnv(gym.Env):
         self._world_rng = None
 
     def _world(self):
-        from waiter_env.env.randomization import World
-
         rng = self._world_rng
-        only_paper = "randomized" not in self.families
-        if only_paper or ("paper" in self.families and rng.random() < self.cfg.paper_probability):
-            if self._paper is None:
-                self._paper = (World(), self._build(self.nominal))
-            return self._paper
+        drawn = [f for f in self.families if f != "paper"]
+        if not drawn or ("paper" in self.families and rng.random() < self.cfg.paper_probability):
+            return self._paper_entry()
+        if (drawn[0] if len(drawn) == 1 else drawn[int(rng.integers(len(drawn)))]) == "uncertain":
+            return self._uncertain_world(rng), self._paper_entry()[1]
         if len(self._pool) < self.cfg.world_pool or rng.random() < self.cfg.new_world_probability:
             world = self.randomize.draw(rng, self.nominal.cups.count)
             entry = (world, self._build(world.known(self.nominal)))
@@ -85,6 +95,23 @@ class ControllerEnv(gym.Env):
             self._pool.append(entry)
             return entry
         return self._pool[int(rng.integers(len(self._pool)))]
+
+    def _paper_entry(self):
+        from waiter_env.env.randomization import World
+
+        if self._paper is None:
+            self._paper = (World(), self._build(self.nominal))
+        return self._paper
+
+    def _uncertain_world(self, rng: np.random.Generator):
+        """A world of the bench's uncertain family (``draw_variants``' order): the truth is the plant's."""
+        from waiter_env.env.randomization import World
+
+        nominal = self.nominal
+        truth = nominal.uncertainty.draw(rng, nominal.cups.mu, nominal.cups.count)
+        return World(truth_seed=int(rng.integers(2**31)), mass_factor=truth["cup_mass_factor"], true_mu=truth["mu"],
+                     true_cup_offsets_m=tuple(map(tuple, truth["cup_offsets_m"].tolist())),
+                     com_height_factor=truth["com_height_factor"])
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -96,7 +123,8 @@ class ControllerEnv(gym.Env):
                                    options={"world": world, **self._reset_options(obj)})
         self._raw = obs
         self._slip = np.asarray(info["cup_slip_m"], float).copy()
-        self._world_name = "paper" if world.is_nominal else f"randomized {world.truth_seed}"
+        family = "paper" if world.is_nominal else "uncertain" if world.hides_cups else "randomized"
+        self._world_name = family if world.is_nominal else f"{family} {world.truth_seed}"
         return self.controller.observation(obs), {"world": self._world_name}
 
     def step(self, action):

@@ -40,14 +40,19 @@ Observation (float32, 26): phase tau / t_e, lambda - 1, s, s_dot / 0.5, s_ddot, 
 (theta, theta_dot, theta_ddot) scaled by theta_max, omega and omega^2, the nominal specific force
 at the commanded state (mean over cups, x, y, z - g, / g), the level reference's in-plane force
 at tau, tau + 0.1 s, tau + 0.2 s (/ g), the largest stick ratio at the commanded state, the
-largest cup offset / 1 mm, the mean cup offset (x, y) / 1 mm, mu / 0.34 - 1, and t - tau (the
-time lost against the reference clock, s).
+largest cup slip / 1 mm, the mean cup slip (x, y) / 1 mm, the known mu / 0.34 - 1, and t - tau
+(the time lost against the reference clock, s). A cup's slip is its measured offset in E minus
+the one at the episode's first observation: what a cell senses of a cup placed by hand, whose
+true point it is not told (the bench's uncertain family).
 
-Training worlds: the paper's world (probability ``paper_probability``) or randomized worlds of
-WaiterEnv's domain randomization (``waiter_env.env.randomization``: the ranges of the bench's
-randomized family), drawn from their own generator seeded with (seed, "worlds"), so they are not
-the bench's; a worker keeps ``world_pool`` of them and replaces one with a fresh draw with
-probability ``new_world_probability`` per episode.
+Training worlds (``families``, ``interface.ControllerEnv``): the paper's world (probability
+``paper_probability``), randomized worlds of WaiterEnv's domain randomization
+(``waiter_env.env.randomization``: the ranges of the bench's randomized family, mu and the cup
+points told) and uncertain worlds (the bench's uncertain family: the cups' mu, mass, points and
+fill drawn from the scenario's ``[uncertainty]`` and hidden, the reference the nominal one), drawn
+from their own generator seeded with (seed, "worlds"), so they are not the bench's; a worker
+keeps ``world_pool`` randomized worlds and replaces one with a fresh draw with probability
+``new_world_probability`` per episode.
 """
 from __future__ import annotations
 
@@ -62,7 +67,7 @@ from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
 from .. import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
-from .interface import ControllerEnv
+from .interface import FAMILIES, ControllerEnv
 from .level import G, LevelGeometry
 
 OBS_SIZE = 26
@@ -97,6 +102,7 @@ class ResidualConfig:
             - slip_per_mm sum_i (slip_i increase / 1 mm) - stick_weight sum_i max(0, stick_i - stick_soft)
             + success_bonus [success] - failure_penalty [failure].
         max_steps: control steps per training episode.
+        families: the training worlds' families, of "paper", "randomized", "uncertain".
         paper_probability, world_pool, new_world_probability: training worlds (module docstring).
     """
 
@@ -119,6 +125,7 @@ class ResidualConfig:
     success_bonus: float = 10.0
     failure_penalty: float = 30.0
     max_steps: int = RESIDUAL_MAX_STEPS
+    families: tuple[str, ...] = ("paper", "randomized")
     paper_probability: float = 0.3
     world_pool: int = 6
     new_world_probability: float = 0.25
@@ -141,6 +148,12 @@ class ResidualConfig:
         if not 0.0 < self.lambda_span < self.lambda_base:
             raise ValueError(f"lambda_span must be in (0, lambda_base), got {self.lambda_span}")
         object.__setattr__(self, "boost_s", tuple(float(v) for v in self.boost_s))  # YAML gives a list
+        families = (self.families,) if isinstance(self.families, str) else tuple(self.families)
+        object.__setattr__(self, "families", families)
+        unknown = sorted(set(families) - set(FAMILIES))
+        if unknown or not families:
+            raise ValueError(f"families: unknown world family {unknown[0] if unknown else '(none)'!r} "
+                             f"(known: {', '.join(FAMILIES)})")
         if not (self.lambda_boost >= 0 and len(self.boost_s) == 2 and 0.0 <= self.boost_s[0] < self.boost_s[1] <= 1.0):
             raise ValueError(f"lambda_boost must be >= 0 and boost_s increasing in [0, 1], got "
                              f"{self.lambda_boost}, {self.boost_s}")
@@ -241,6 +254,7 @@ class ResidualController:
 
     def reset(self) -> None:
         self.tau, self.clock = 0.0, None  # clock: lambda, lambda_dot; the first action sets lambda
+        self._offsets0 = None  # the cups' offsets at the episode's first observation
         self.theta = np.zeros((3, 2))  # rows: angle, rate, acceleration; columns: about x, y
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
@@ -250,6 +264,9 @@ class ResidualController:
         f = self.ref.model.cup_specific_forces(*self.ref.commanded_joints(x))
         stick = float(np.max(self.ref.known.cups.stick_ratios(f, self.ref.mu)))
         offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
+        if self._offsets0 is None:
+            self._offsets0 = offsets.copy()
+        offsets = offsets - self._offsets0
         slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
         fm = f.mean(axis=0) / G
         w, c = self.cfg.tilt_omega, self.cfg.theta_max_rad
@@ -321,13 +338,14 @@ class WaiterResidualEnv(ControllerEnv):
     Args:
         scenario: the nominal scenario TOML (default: the paper's).
         config: ResidualConfig.
-        families: "paper", "randomized" or both (the mix of ``paper_probability``).
+        families: of "paper", "randomized", "uncertain" (the mix of ``paper_probability``; default
+            ``config.families``).
     """
 
     def __init__(self, scenario: str | None = None, config: ResidualConfig | dict | None = None,
-                 families: tuple[str, ...] = ("paper", "randomized"), render_mode: str | None = None):
+                 families: tuple[str, ...] | None = None, render_mode: str | None = None):
         self.cfg = ResidualConfig.from_dict(config) if isinstance(config, dict) else (config or ResidualConfig())
-        super().__init__(scenario, families, render_mode, OBS_SIZE)
+        super().__init__(scenario, self.cfg.families if families is None else families, render_mode, OBS_SIZE)
 
     def _build(self, known: Scenario) -> ResidualReference:
         return ResidualReference(known, control_dt_s=self.dt)

@@ -166,6 +166,48 @@ def test_residual_env_is_seeded_and_draws_randomized_worlds():
     assert all(w.startswith("randomized") for w in first)
 
 
+def test_residual_uncertain_family_hides_the_truth_and_plays_the_benchs_worlds():
+    """The uncertain training family: the bench's draws and plant, the nominal reference whatever
+    the world, and an observation that does not depend on the cups' hidden truth."""
+    from planners.bench import BenchConfig, draw_variants
+    from planners.bench.config import variant_scenarios
+    from waiter_env.env.randomization import RandomizeError, World
+
+    env = WaiterResidualEnv(config=ResidualConfig(families=("uncertain",)))
+    try:
+        names = [env.reset(seed=0)[1]["world"], env.reset()[1]["world"]]
+        assert all(n.startswith("uncertain") for n in names) and names[0] != names[1]
+        nominal, inner, plant = env.nominal, env.env.unwrapped, env.env.unwrapped.backend.plant
+        assert env.controller.ref is env._paper[1] and env.controller.ref.known is nominal
+        bench = draw_variants(BenchConfig(episodes=2, seed=5, families=("uncertain",)), nominal)
+        rng = np.random.default_rng([5, 1])  # the generator of the bench's uncertain draws
+        seen = []
+        for v in bench:
+            raw, _ = inner.reset(seed=3, options={"world": env._uncertain_world(rng),
+                                                  "wrist0_rad": env.controller.ref.wrist0})
+            true = variant_scenarios(nominal, v)[1]
+            cups, told = plant.scenario.true_cups(), true.true_cups()
+            assert (cups.mu, cups.mass_kg, cups.com_height) == (told.mu, told.mass_kg, told.com_height)
+            assert np.array_equal(cups.positions_m, told.positions_m) and cups.mu != nominal.cups.mu
+            assert np.array_equal(plant.scenario.truth.mass_factors, true.truth.mass_factors)
+            assert inner.mu == nominal.cups.mu  # the env's stick ratios use the known mu
+            env.controller.reset()
+            seen.append((raw, env.controller.observation(raw),
+                         plant.client.getDynamicsInfo(plant.robot_id, plant.cups.links[0])[1]))
+        (raw_a, obs_a, mu_a), (raw_b, obs_b, mu_b) = seen
+        cups = inner.obs_slices()["cups"]
+        assert not np.allclose(raw_a[cups], raw_b[cups], atol=1e-4)  # the plant placed the cups elsewhere
+        assert np.array_equal(obs_a, obs_b) and mu_a != pytest.approx(mu_b)  # and the controller cannot tell
+    finally:
+        env.close()
+    with pytest.raises(RandomizeError, match="true_mu"):
+        World(true_mu=-0.1).plant(nominal)
+    assert World.from_option(World(true_mu=0.3, com_height_factor=0.9).to_dict()) == World(
+        true_mu=0.3, com_height_factor=0.9)
+    with pytest.raises(ValueError, match="unknown world family 'uncertan'"):
+        ResidualConfig(families=("uncertan",))
+
+
 # --- SB3 tooling ----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["scratch", "residual"])
 def test_module_form_ids_work_in_forkserver_subproc_workers(method):

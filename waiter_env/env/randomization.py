@@ -9,7 +9,9 @@ randomized family (planners/bench/config.py):
 The draws come in that order from one generator (the env's ``np_random``), so a generator in the
 same state gives the bench's world. The controller (feed-forward, eq. 11) and the env's stick
 ratios know mu and the cup positions of the episode, but not the true robot or the cup mass, as
-the bench's planners do.
+the bench's planners do. A World can also hide the cups' truth from the controller (true mu,
+points, fill: ``World.plant``), as the bench's uncertain family does; ``RandomizeConfig`` never
+draws it.
 """
 from __future__ import annotations
 
@@ -83,17 +85,28 @@ class RandomizeConfig:
 class World:
     """One episode's world relative to the scenario: factors 1 and shifts 0 are the scenario's.
 
+    mu_factor and cup_shift_m are told to the controller (``known``); the other fields are the
+    plant's alone (``plant``): the bench's uncertain family sets the last three, the cups' truth
+    drawn from the scenario's ``[uncertainty]``, which no controller is told.
+
     Attributes:
         mu_factor: mu over the scenario's.
         cup_shift_m: (n_cups, 2) x, y shifts of the cups in E, m (empty: none).
         truth_seed: the plant's random true robot (None: the scenario's [truth]).
         mass_factor: the cups' true mass over the scenario's (the controller assumes the scenario's).
+        true_mu: the cups' true mu (None: the known one, scenario mu x mu_factor).
+        true_cup_offsets_m: (n_cups, 2) each cup's true point minus its known one in E's x, y, m
+            (empty: at the known points).
+        com_height_factor: the cups' true centre-of-mass height over the scenario's.
     """
 
     mu_factor: float = 1.0
     cup_shift_m: tuple = ()
     truth_seed: int | None = None
     mass_factor: float = 1.0
+    true_mu: float | None = None
+    true_cup_offsets_m: tuple = ()
+    com_height_factor: float = 1.0
 
     @classmethod
     def from_option(cls, value) -> "World":
@@ -111,14 +124,22 @@ class World:
             raise RandomizeError(f"options['world'] has unknown field {unknown[0]!r} "
                                  f"(known: {', '.join(sorted(known))})")
         shift = value.get("cup_shift_m", ())
+        hidden = value.get("true_cup_offsets_m", ())
         return cls(float(value.get("mu_factor", 1.0)), tuple(map(tuple, np.asarray(shift, float).tolist())),
                    None if value.get("truth_seed") is None else int(value["truth_seed"]),
-                   float(value.get("mass_factor", 1.0)))
+                   float(value.get("mass_factor", 1.0)),
+                   None if value.get("true_mu") is None else float(value["true_mu"]),
+                   tuple(map(tuple, np.asarray(hidden, float).tolist())), float(value.get("com_height_factor", 1.0)))
 
     @property
     def is_nominal(self) -> bool:
         return (self.mu_factor == 1.0 and not np.any(self.cup_shift_m) and self.truth_seed is None
-                and self.mass_factor == 1.0)
+                and self.mass_factor == 1.0 and not self.hides_cups)
+
+    @property
+    def hides_cups(self) -> bool:
+        """The plant's cups have a truth the controller is not told (true mu, points or fill)."""
+        return self.true_mu is not None or bool(np.any(self.true_cup_offsets_m)) or self.com_height_factor != 1.0
 
     def known(self, nominal: Scenario) -> Scenario:
         """The scenario as the controller knows it: mu and the cup positions of this world."""
@@ -135,6 +156,22 @@ class World:
         known_cups = dataclasses.replace(cups, mu=cups.mu * self.mu_factor, positions_m=pos)
         return dataclasses.replace(nominal, cups=known_cups)
 
+    def plant(self, known: Scenario) -> Scenario:
+        """``known`` (this world's ``known``) with the cups' hidden truth in its [truth], which the
+        plant alone reads (``Scenario.true_cups``); ``known`` itself when nothing is hidden."""
+        if not self.hides_cups:
+            return known
+        if not (self.com_height_factor > 0 and (self.true_mu is None or self.true_mu > 0)):
+            raise RandomizeError(f"World.true_mu and com_height_factor must be > 0, got {self.true_mu}, "
+                                 f"{self.com_height_factor}")
+        offsets = np.asarray(self.true_cup_offsets_m, float) if len(self.true_cup_offsets_m) else None
+        try:
+            return known.with_cup_truth(self.true_mu, known.truth.cup_mass_factor, offsets, self.com_height_factor)
+        except WaiterError as exc:
+            raise RandomizeError(f"World's cup truth is not a valid world: {exc}") from None
+
     def to_dict(self) -> dict:
         return {"mu_factor": self.mu_factor, "cup_shift_m": [list(r) for r in self.cup_shift_m],
-                "truth_seed": self.truth_seed, "mass_factor": self.mass_factor}
+                "truth_seed": self.truth_seed, "mass_factor": self.mass_factor, "true_mu": self.true_mu,
+                "true_cup_offsets_m": [list(r) for r in self.true_cup_offsets_m],
+                "com_height_factor": self.com_height_factor}
