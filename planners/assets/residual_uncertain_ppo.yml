@@ -1,7 +1,11 @@
 # Hyperparameters of planners/assets/residual_uncertain_ppo_waiter.zip, in RL Baselines3 Zoo's
-# layout (as residual_ppo.yml, whose PPO settings and reward it keeps): the residual trained over
-# the randomized family (mu and cup points told) and the uncertain one (the cups' mu, mass, points
-# and fill drawn from the scenario's [uncertainty] and hidden; a random true robot), half each.
+# layout: the residual trained on the uncertain family alone (the cups' mu, mass, points and fill
+# drawn from the scenario's [uncertainty] and hidden; a random true robot; the controller knows the
+# nominal scenario and its ranges). PPO settings as residual_ppo.yml; the success bonus is 40, not
+# 10: a cup that slips 1-10 mm ends no episode (failure_slip_m is 10 mm), so with 10 the reward
+# pays less for success than for the time a slower motion costs (a first run, 250k steps over the
+# randomized and uncertain families half each with the bonus at 10, learned one slower clock for
+# every world: 45 % success at 3.20 s on 20 uncertain worlds of bench seed 11, its reference 40 %).
 #   waiter train --hyperparams planners/assets/residual_uncertain_ppo.yml --seed 0 --out logs/train_residual_uncertain
 WaiterResidual-v0:
   policy: 'MlpPolicy'
@@ -33,9 +37,9 @@ WaiterResidual-v0:
       slip_per_mm: 0.25
       stick_soft: 1.0
       stick_weight: 0.5
-      success_bonus: 10.0
+      success_bonus: 40.0
       failure_penalty: 30.0
-      families: [randomized, uncertain]
+      families: [uncertain]
       paper_probability: 0.3
       world_pool: 6
       new_world_probability: 0.25
