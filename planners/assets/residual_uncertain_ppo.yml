@@ -1,11 +1,12 @@
 # Hyperparameters of planners/assets/residual_uncertain_ppo_waiter.zip, in RL Baselines3 Zoo's
-# layout: the residual trained on the uncertain family alone (the cups' mu, mass, points and fill
+# layout (residual_ppo.yml's PPO settings and reward): the residual trained over the randomized
+# family (mu and the cup points told) and the uncertain one (the cups' mu, mass, points and fill
 # drawn from the scenario's [uncertainty] and hidden; a random true robot; the controller knows the
-# nominal scenario and its ranges). PPO settings as residual_ppo.yml; the success bonus is 40, not
-# 10: a cup that slips 1-10 mm ends no episode (failure_slip_m is 10 mm), so with 10 the reward
-# pays less for success than for the time a slower motion costs (a first run, 250k steps over the
-# randomized and uncertain families half each with the bonus at 10, learned one slower clock for
-# every world: 45 % success at 3.20 s on 20 uncertain worlds of bench seed 11, its reference 40 %).
+# nominal scenario and its ranges), half each. It learned one slower clock for every world (t_e
+# 3.20 s), not to adapt; on the bench's uncertain family it is not measurably better than its
+# reference (README). A second run, the uncertain family alone with success_bonus 40 (a cup that
+# slips 1-10 mm ends no episode, so the bonus is what pays for success), did worse on bench seed
+# 11: 35 % success at 3.01 s against this policy's 45 % at 3.20 s and the reference's 40 % at 2.97 s.
 #   waiter train --hyperparams planners/assets/residual_uncertain_ppo.yml --seed 0 --out logs/train_residual_uncertain
 WaiterResidual-v0:
   policy: 'MlpPolicy'
@@ -37,9 +38,9 @@ WaiterResidual-v0:
       slip_per_mm: 0.25
       stick_soft: 1.0
       stick_weight: 0.5
-      success_bonus: 40.0
+      success_bonus: 10.0
       failure_penalty: 30.0
-      families: [uncertain]
+      families: [randomized, uncertain]
       paper_probability: 0.3
       world_pool: 6
       new_world_probability: 0.25

@@ -44,7 +44,7 @@ class ControllerEnv(gym.Env):
         bench's order (``draw_variants``). The controller is built from the nominal scenario,
         the belief, exactly as the bench's ``rl-residual`` row builds it (its reference is
         TOPP-RA's for the nominal mu, not ``lowest_mu``), so it is the paper's object; the truth
-        reaches the plant alone (``World.plant``).
+        reaches the plant alone (``World.cup_truth``).
 
     Subclasses give ``_build(known)`` (the world's object), ``_controller(obj)`` and
     ``_reset_options(obj)``, and set ``cfg`` before calling ``__init__``.

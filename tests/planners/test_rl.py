@@ -201,7 +201,7 @@ def test_residual_uncertain_family_hides_the_truth_and_plays_the_benchs_worlds()
     finally:
         env.close()
     with pytest.raises(RandomizeError, match="true_mu"):
-        World(true_mu=-0.1).plant(nominal)
+        World(true_mu=-0.1).cup_truth()
     assert World.from_option(World(true_mu=0.3, com_height_factor=0.9).to_dict()) == World(
         true_mu=0.3, com_height_factor=0.9)
     with pytest.raises(ValueError, match="unknown world family 'uncertan'"):

@@ -34,9 +34,10 @@ Contract (every array in SI units, joints in URDF order):
 - ``info() -> dict``: backend-specific figures (bus load, missed cycles, ...), JSON-serialisable.
 - ``close()``.
 - Optional, for domain randomization (``EnvConfig.randomize``, ``reset(options={"world": ...})``):
-  ``set_world(known, truth_seed=None, cup_mass_kg=None)`` simulates from the next ``reset`` on the
-  scenario ``known`` (the episode's mu and cup positions) with the seeded random true robot and
-  the cups' true mass. "sim" has it; WaiterEnv refuses randomization on a backend without it.
+  ``set_world(known, truth_seed=None, cup_mass_kg=None, cup_truth=None)`` simulates from the next
+  ``reset`` on the scenario ``known`` (the episode's mu and cup positions) with the seeded random
+  true robot, the cups' true mass and their hidden truth (``World.cup_truth``). "sim" has it;
+  WaiterEnv refuses randomization on a backend without it.
 """
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ The draws come in that order from one generator (the env's ``np_random``), so a 
 same state gives the bench's world. The controller (feed-forward, eq. 11) and the env's stick
 ratios know mu and the cup positions of the episode, but not the true robot or the cup mass, as
 the bench's planners do. A World can also hide the cups' truth from the controller (true mu,
-points, fill: ``World.plant``), as the bench's uncertain family does; ``RandomizeConfig`` never
+points, fill: ``World.cup_truth``), as the bench's uncertain family does; ``RandomizeConfig`` never
 draws it.
 """
 from __future__ import annotations
@@ -86,7 +86,7 @@ class World:
     """One episode's world relative to the scenario: factors 1 and shifts 0 are the scenario's.
 
     mu_factor and cup_shift_m are told to the controller (``known``); the other fields are the
-    plant's alone (``plant``): the bench's uncertain family sets the last three, the cups' truth
+    plant's alone (``cup_truth``): the bench's uncertain family sets the last three, the cups' truth
     drawn from the scenario's ``[uncertainty]``, which no controller is told.
 
     Attributes:
@@ -156,19 +156,17 @@ class World:
         known_cups = dataclasses.replace(cups, mu=cups.mu * self.mu_factor, positions_m=pos)
         return dataclasses.replace(nominal, cups=known_cups)
 
-    def plant(self, known: Scenario) -> Scenario:
-        """``known`` (this world's ``known``) with the cups' hidden truth in its [truth], which the
-        plant alone reads (``Scenario.true_cups``); ``known`` itself when nothing is hidden."""
+    def cup_truth(self) -> dict | None:
+        """The cups' hidden truth as ``Scenario.with_cup_truth``'s keywords (mu, cup_offsets_m,
+        com_height_factor), which the plant alone simulates (``simulation.world_scenario``); None
+        when nothing is hidden."""
         if not self.hides_cups:
-            return known
+            return None
         if not (self.com_height_factor > 0 and (self.true_mu is None or self.true_mu > 0)):
             raise RandomizeError(f"World.true_mu and com_height_factor must be > 0, got {self.true_mu}, "
                                  f"{self.com_height_factor}")
         offsets = np.asarray(self.true_cup_offsets_m, float) if len(self.true_cup_offsets_m) else None
-        try:
-            return known.with_cup_truth(self.true_mu, known.truth.cup_mass_factor, offsets, self.com_height_factor)
-        except WaiterError as exc:
-            raise RandomizeError(f"World's cup truth is not a valid world: {exc}") from None
+        return {"mu": self.true_mu, "cup_offsets_m": offsets, "com_height_factor": self.com_height_factor}
 
     def to_dict(self) -> dict:
         return {"mu_factor": self.mu_factor, "cup_shift_m": [list(r) for r in self.cup_shift_m],

@@ -282,8 +282,8 @@ class WaiterEnv(gym.Env):
             raise EnvError("this backend cannot change the world per episode (options['world'] needs 'sim')")
         known = world.known(self.scenario)
         if hasattr(self.backend, "set_world"):
-            self.backend.set_world(world.plant(known), world.truth_seed,
-                                   self.scenario.cups.mass_kg * world.mass_factor)
+            self.backend.set_world(known, world.truth_seed, self.scenario.cups.mass_kg * world.mass_factor,
+                                   world.cup_truth())
         self.mu = float(known.cups.mu)
         self._known_cups = known.cups
         self.cups_start_E = np.array(known.cups.positions_m, float)

@@ -51,10 +51,11 @@ class SimBackend:
         self._exact = noise is None
         self.saturated_steps = 0
 
-    def set_world(self, known: Scenario, truth_seed: int | None = None, cup_mass_kg: float | None = None) -> None:
+    def set_world(self, known: Scenario, truth_seed: int | None = None, cup_mass_kg: float | None = None,
+                  cup_truth: dict | None = None) -> None:
         """Simulate another world from the next ``reset`` on (``simulation.world_scenario``): the
         optional capability of ``protocols.Backend`` that domain randomization needs."""
-        self.plant.set_world(world_scenario(known, truth_seed, cup_mass_kg))
+        self.plant.set_world(world_scenario(known, truth_seed, cup_mass_kg, cup_truth))
 
     def reset(self, seed: int | None = None, q0=None) -> None:
         self.plant.reset(seed=seed, q0=q0)

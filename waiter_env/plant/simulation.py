@@ -465,12 +465,17 @@ def default_start(scenario: Scenario) -> np.ndarray:
     return np.concatenate([q123, model.level_tray_wrist(q123)])
 
 
-def world_scenario(known: Scenario, truth_seed: int | None = None, cup_mass_kg: float | None = None) -> Scenario:
+def world_scenario(known: Scenario, truth_seed: int | None = None, cup_mass_kg: float | None = None,
+                   cup_truth: dict | None = None) -> Scenario:
     """The plant's world of a domain-randomized episode: ``known`` (the cups' positions and mu as
     the controller knows them) with the seeded random true robot ``TruthSpec.random(truth_seed)``
     (None: ``known``'s own [truth]) and the cups' true mass (None: ``known``'s). The same draw as
     ``Scenario.with_random_truth``, without its 20 ms of validation: the changes lie in ranges that
-    ``waiter_env.env.randomization`` validated once."""
+    ``waiter_env.env.randomization`` validated once. ``cup_truth``: the cups' hidden truth
+    (``World.cup_truth``: mu, cup_offsets_m, com_height_factor, validated here: a cup stays on the
+    tray), kept over the random robot as ``with_random_truth`` keeps it."""
+    if cup_truth is not None:
+        known = known.with_cup_truth(cup_mass_factor=known.truth.cup_mass_factor, **cup_truth)
     truth = known.truth if truth_seed is None else dataclasses.replace(
         TruthSpec.random(truth_seed, known.urdf.read_text()), **known.truth.cup_fields())
     cups_spec = known.cups if cup_mass_kg is None else dataclasses.replace(known.cups, mass_kg=float(cup_mass_kg))
