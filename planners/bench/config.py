@@ -12,8 +12,8 @@ from waiter_env.control import with_cup_payload
 from waiter_env.errors import WaiterError
 from waiter_env.scenario import PAPER_SCENARIO, Scenario, load_scenario
 
-METHODS = ("planner", "planner-robust", "oracle", "mpc", "toppra", "rl", "rl-reference", "rl-residual", "rl-residual-reference",
-           "naive")
+METHODS = ("planner", "planner-robust", "oracle", "mpc", "toppra", "rl", "rl-reference", "rl-residual",
+           "rl-residual-reference", "naive")
 FAMILIES = ("paper", "randomized", "uncertain")
 DEFAULT_FAMILIES = ("paper", "randomized")
 

@@ -57,8 +57,8 @@ from waiter_env.lazy import exports_of, lazy_exports
 
 _EXPORTS = exports_of({
     ".config": ("ALGORITHMS", "METHODS", "ENV_IDS", "ASSETS", "SHIPPED_POLICY", "SHIPPED_RESIDUAL_POLICY",
-                "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS", "SHIPPED_PATH_HYPERPARAMS", "SHIPPED_JERK_POLICY", "TrainingError", "require_rl", "TrainConfig",
-                "TrainResult", "config_from_hyperparams"),
+                "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS", "SHIPPED_PATH_HYPERPARAMS", "SHIPPED_JERK_POLICY",
+                "TrainingError", "require_rl", "TrainConfig", "TrainResult", "config_from_hyperparams"),
     ".envs": ("observation_scale", "ScaledObservation", "SuccessInfo", "scratch_wrapper", "make_env", "vector_env",
               "eval_env"),
     ".training": ("train", "evaluate", "build_model", "save_model", "plot_curve", "tensorboard_folder", "policy_meta"),
