@@ -56,3 +56,37 @@ class LevelGeometry:
         qd = np.concatenate([q1[:3] * sd, x[5:8]])
         qdd = np.concatenate([q2[:3] * sd * sd + q1[:3] * sdd, x[9:12]])
         return q, qd, qdd
+
+
+class CupReadings:
+    """What the controllers read of the cups from WaiterEnv's raw observation: the nominal model's
+    mean specific force / g and largest stick ratio (eq. 18, the known mu) at the commanded chain
+    state, and each cup's slip, its measured offset in E minus the one at the episode's first
+    reading (what a cell senses of a cup placed by hand, whose true point it is not told).
+
+    Args:
+        geometry: a ``LevelGeometry`` of the known world.
+        cups: the raw observation's slice of the cups' offsets (None: no cups).
+    """
+
+    def __init__(self, geometry: LevelGeometry, cups: slice | None):
+        self.geo, self.cups = geometry, cups
+        self.reset()
+
+    def reset(self) -> None:
+        self._offsets0 = None
+
+    def read(self, obs: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At the raw observation ``obs`` and chain state x: the mean specific force (x, y, z - g) / g
+        (3,), (min(stick, 3), min(largest slip / 1 mm, 10)) (2,) and the mean slip (x, y) / 1 mm
+        clipped to +-10 (2,)."""
+        f = self.geo.model.cup_specific_forces(*self.geo.commanded_joints(x))
+        stick = float(np.max(self.geo.known.cups.stick_ratios(f, self.geo.mu)))
+        offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
+        if self._offsets0 is None:
+            self._offsets0 = offsets.copy()
+        offsets = offsets - self._offsets0
+        slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
+        fm = f.mean(axis=0) / G
+        return (np.array([fm[0], fm[1], fm[2] - 1.0]), np.array([min(stick, 3.0), min(slip / 1e-3, 10.0)]),
+                np.clip(offsets.mean(axis=0) / 1e-3, -10, 10))

@@ -57,7 +57,7 @@ from waiter_env.trajectory import propagate
 
 from .. import PATH_ENV_ID, PATH_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
 from .interface import ControllerEnv
-from .level import G, LevelGeometry
+from .level import CupReadings, LevelGeometry
 from .residual import MU_NOMINAL
 
 OBS_SIZE = 23
@@ -210,14 +210,14 @@ class PathController:
         self._gain = deadbeat_gain(self.dt, self.H)
         self._Az, self._Bz = _clock_chain(self.cfg.rate_omega, self.dt, self.cfg.clock_s)
         self._Ag, self._Bg = _discrete(_critical_lag(4, self.cfg.gain_omega), self.dt)
-        self.cups = (obs_slices or {}).get("cups")
+        self.readings = CupReadings(geometry, (obs_slices or {}).get("cups"))
         self.reset()
 
     def reset(self) -> None:
         self.z = np.array([0.0, 1.0, 0.0, 0.0, 0.0])  # the clock: tau, the rate and its derivatives
         self.g = np.array([self.cfg.tilt_gain, 0.0, 0.0, 0.0])  # the tilt gain and its three rates
         self.tilt = np.zeros(2)  # the target tray normal's x, y in the level frame
-        self._offsets0 = None  # the cups' offsets at the episode's first observation
+        self.readings.reset()
 
     def path_state(self, z: np.ndarray | None = None) -> np.ndarray:
         """(s, s_dot, s_ddot) of the clock state z (default: the current one)."""
@@ -291,23 +291,14 @@ class PathController:
         """The agent's observation (OBS_SIZE,) float32 from WaiterEnv's raw observation."""
         obs = np.asarray(obs, float)
         x = chain_state(obs)
-        f = self.geo.model.cup_specific_forces(*self.geo.commanded_joints(x))
-        stick = float(np.max(self.geo.known.cups.stick_ratios(f, self.geo.mu)))
-        offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
-        if self._offsets0 is None:
-            self._offsets0 = offsets.copy()
-        offsets = offsets - self._offsets0
-        slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
-        fm = f.mean(axis=0) / G
+        force, stick_slip, mean_slip = self.readings.read(obs, x)
         c = self.cfg
         s, sd, sdd = self.path_state()
         tau, rate, rate_d = self.z[:3]
         caps = [self.speed_cap(s + ds) / SPEED_SCALE for ds in (0.0, 0.05, 0.1)]
         out = np.concatenate([[s, sd / SPEED_SCALE, sdd, min(tau, 1.0), rate - 1.0, rate_d / c.rate_omega],
                               caps, [1.0 - s, self.g[0] - c.tilt_gain, self.g[1] / c.gain_omega], self.tilt,
-                              [fm[0], fm[1], fm[2] - 1.0], [min(stick, 3.0), min(slip / 1e-3, 10.0)],
-                              np.clip(offsets.mean(axis=0) / 1e-3, -10, 10),
-                              [self.geo.mu / MU_NOMINAL - 1.0, obs[-1] / 5.0]])
+                              force, stick_slip, mean_slip, [self.geo.mu / MU_NOMINAL - 1.0, obs[-1] / 5.0]])
         return out.astype(np.float32)
 
 

@@ -68,7 +68,7 @@ from waiter_env.trajectory import Trajectory, propagate, sample_chain
 
 from .. import RESIDUAL_ENV_ID, RESIDUAL_MAX_STEPS  # noqa: F401 (registered by planners/__init__)
 from .interface import FAMILIES, ControllerEnv
-from .level import G, LevelGeometry
+from .level import G, CupReadings, LevelGeometry
 
 OBS_SIZE = 26
 MU_NOMINAL = 0.34
@@ -249,35 +249,27 @@ class ResidualController:
         self._Ld, self._Lb = critical_filter(2, self.cfg.lambda_omega, self.dt)
         self._LdH = np.linalg.matrix_power(self._Ld, self.H)
         self._LbH = sum(np.linalg.matrix_power(self._Ld, k) @ self._Lb for k in range(self.H))
-        self.cups = (obs_slices or {}).get("cups")
+        self.readings = CupReadings(reference, (obs_slices or {}).get("cups"))
         self.reset()
 
     def reset(self) -> None:
         self.tau, self.clock = 0.0, None  # clock: lambda, lambda_dot; the first action sets lambda
-        self._offsets0 = None  # the cups' offsets at the episode's first observation
+        self.readings.reset()
         self.theta = np.zeros((3, 2))  # rows: angle, rate, acceleration; columns: about x, y
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
         """The agent's observation (OBS_SIZE,) float32 from WaiterEnv's raw observation."""
         obs = np.asarray(obs, float)
         x = chain_state(obs)
-        f = self.ref.model.cup_specific_forces(*self.ref.commanded_joints(x))
-        stick = float(np.max(self.ref.known.cups.stick_ratios(f, self.ref.mu)))
-        offsets = obs[self.cups].reshape(-1, 2) if self.cups is not None else np.zeros((1, 2))
-        if self._offsets0 is None:
-            self._offsets0 = offsets.copy()
-        offsets = offsets - self._offsets0
-        slip = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1])))
-        fm = f.mean(axis=0) / G
+        force, stick_slip, mean_slip = self.readings.read(obs, x)
         w, c = self.cfg.tilt_omega, self.cfg.theta_max_rad
         th = self.theta / np.array([[c], [c * w], [c * w * w]])
         out = np.concatenate([
             [min(self.tau / self.ref.t_e, 1.0), self.lam - 1.0, x[0], x[4] / 0.5, x[8]],
-            th.ravel(), [fm[0], fm[1], fm[2] - 1.0],
+            th.ravel(), force,
             self.ref.force_ahead(self.tau, 0.0), self.ref.force_ahead(self.tau, 0.1),
             self.ref.force_ahead(self.tau, 0.2),
-            [min(stick, 3.0), min(slip / 1e-3, 10.0)], np.clip(offsets.mean(axis=0) / 1e-3, -10, 10),
-            [self.ref.mu / MU_NOMINAL - 1.0, min(obs[-1] - self.tau, 3.0)]])
+            stick_slip, mean_slip, [self.ref.mu / MU_NOMINAL - 1.0, min(obs[-1] - self.tau, 3.0)]])
         return out.astype(np.float32)
 
     @property
