@@ -80,6 +80,9 @@ class PathConfig:
         tilt_gain_span: a[1] = +-1 moves the gain by this much.
         gain_omega: the gain follows its demand through a critically damped fourth-order lag with
             its poles here, rad/s.
+        tilt_corrections: passes that re-lean the tray toward the tilted motion's own force at the
+            target (0: none; 1 and 2 slid a cup within half a second at every rate tried: leaning
+            toward the force swings the cups further, a loop that does not converge).
         horizon_steps: the dead-beat tracker's horizon (control steps).
         time_cost_per_s, progress, slip_per_mm, stick_soft, stick_weight, success_bonus,
         failure_penalty: the training reward (``interface.shaped_reward``).
@@ -133,6 +136,8 @@ class PathConfig:
                              f"{self.tilt_gain} +- {self.tilt_gain_span}")
         if self.horizon_steps < 3:
             raise ValueError(f"PathConfig.horizon_steps must be >= 3, got {self.horizon_steps}")
+        if self.tilt_corrections < 0:
+            raise ValueError(f"PathConfig.tilt_corrections must be >= 0, got {self.tilt_corrections}")
         for name in ("paper_probability", "new_world_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PathConfig.{name} must be in [0, 1], got {getattr(self, name)}")
@@ -268,23 +273,23 @@ class PathController:
     def command(self, action, obs: np.ndarray) -> np.ndarray:
         """Normalized jerk (4,) for this step; advances the clock and the gain by one step.
 
-        The tilt of the level motion's force leaves out what the tilting itself does to the cups
-        (the tray turns about the wrist centre, 0.2-0.3 m from them), so the tilt is corrected
-        once by the alignment of the tilted motion's own force at the target."""
+        The lean toward the level motion's force leaves out what the leaning itself does to the
+        cups (the tray turns about the wrist centre, 0.2-0.3 m from them); ``tilt_corrections``
+        passes re-lean it toward the tilted motion's own force at the target."""
         a = np.clip(np.asarray(action, float).reshape(-1), -1.0, 1.0)
         x = chain_state(np.asarray(obs, float))
         states = [self._advance(self.z, self.g, a)]
         for _ in range(self.H):  # the dead-beat target H steps on, and one more for its derivatives
             states.append(self._advance(*states[-1], a))
         stencil, R_corr = states[-3:], np.eye(3)
-        for _ in range(1 + self.cfg.tilt_corrections):
-            target, joints = self._stencil_target(stencil, self._wrists(stencil, x[1:4], R_corr))
+        target, joints = self._stencil_target(stencil, self._wrists(stencil, x[1:4], R_corr))
+        for _ in range(self.cfg.tilt_corrections):
             f = self.geo.model.cup_specific_forces(*joints).mean(axis=0)
             R_corr = R_corr @ _aligned_rotation(f, float(stencil[1][1][0]))
+            target, joints = self._stencil_target(stencil, self._wrists(stencil, x[1:4], R_corr))
         free = propagate(x, np.zeros(4), self.H * self.dt)
         u = self._gain @ (target - free).reshape(3, 4)
         self.z, self.g = states[0]
-        self._target_force = f
         return np.clip(u / self.geo.jerk_max, -1.0, 1.0).astype(np.float32)
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
