@@ -4,7 +4,7 @@ far the tray leans into it, with no planned motion to follow.
 What the method knows (stated, as for every ``waiter bench`` row): the scenario as a user knows it,
 through the nominal model's level-tray path (``level.LevelGeometry``: the arm's q1..q3(s) and the
 level wrist, the joint-speed limits along s), the nominal model's specific forces at the cups and
-the known mu; the true robot, mu and cups only as the plant's motion and the cups' offsets show
+the known mu; the true robot, mu and cups only as the plant's motion and the cups' slip show
 them.
 
 Action a in [-1, 1]^2, held for one control step (10 ms):
@@ -66,7 +66,7 @@ SPEED_SCALE = 1.5  # 1/s, the observation's scale of s_dot and the caps
 
 @dataclass(frozen=True)
 class PathConfig:
-    """The path action's ranges, the governor and the training reward (module docstring).
+    """The path action's ranges, its lags and the training reward (module docstring).
 
     Attributes:
         clock_s: the duration of the motion at a[0] = 0, s (the clock's rate 1).
