@@ -70,15 +70,20 @@ def interleaved(env: WaiterEnv, torques: list, bare: Plant,
 
 
 def record_plant_torques(env: WaiterEnv) -> list[np.ndarray]:
-    """Make the env's plant keep each step's torque command (the list fills as it steps)."""
-    plant, torques = env.backend.plant, []
-    step = plant.step
+    """Make the env's backend keep each plant step's applied torque (the list fills as it steps).
+    Read from the blocks it returns: the jerk mode steps the plant through ``Plant.step_feedback``,
+    not ``Plant.step``; replaying the saturated torque through ``Plant.step`` saturates it again
+    to the same value."""
+    backend, torques = env.backend, []
 
-    def recording_step(tau_cmd_nm) -> None:
-        torques.append(np.array(tau_cmd_nm, float))
-        step(tau_cmd_nm)
+    def recording(method):
+        def run(*args):
+            block = method(*args)
+            torques.extend(np.array(block.tau_nm, float))
+            return block
+        return run
 
-    plant.step = recording_step
+    backend.track, backend.apply_torque = recording(backend.track), recording(backend.apply_torque)
     return torques
 
 

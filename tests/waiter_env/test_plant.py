@@ -111,6 +111,27 @@ def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render
             plant.render()
 
 
+def test_the_feedback_block_steps_exactly_as_step_does_saturation_included(scenario, model, rng):
+    """``step_feedback`` (the env's 25-step block, on Python floats) moves the arm, the cups and
+    the clock bit-identically to ``step`` called with the same law, and saturates where it does."""
+    q0 = default_start(scenario)
+    k_q, k_qd = 4000.0 * np.ones(6), 40.0 * np.ones(6)
+    g = model.gravity_torque(q0)
+    offset = g + k_q * q0 + 900.0 * rng.standard_normal((400, 6))  # stiff and loud: many steps saturate
+    with Plant(scenario) as plant, Plant(scenario) as loop:
+        q, qd, tau = plant.step_feedback(offset, k_q, k_qd)
+        rows = []
+        for row in offset:
+            loop.step(row - k_q * loop._q - k_qd * loop._qd)
+            rows.append((loop._q, loop._qd, loop.tau_applied_nm))
+        assert np.array_equal(q, np.array([r[0] for r in rows])) and np.array_equal(qd, np.array([r[1] for r in rows]))
+        assert np.array_equal(tau, np.array([r[2] for r in rows]))
+        assert np.array_equal(plant.cup_positions_E(), loop.cup_positions_E())
+        assert (plant.t_s, plant.steps) == (loop.t_s, loop.steps) and np.array_equal(plant.q, loop.q)
+        assert 0 < np.count_nonzero((np.abs(tau) >= plant.tau_max_nm).any(axis=1)) < len(tau)
+        assert np.abs(q[-1] - q0).max() > 1e-3
+
+
 def test_torques_saturate_at_table_3(scenario):
     with Plant(scenario, PlantConfig(with_cups=False)) as plant:
         plant.step(np.full(6, 1e5))

@@ -106,10 +106,12 @@ class BlockReference:
             return joint_trajectory(self.model, self.path, _at_path_ends(xs))
         start = self.arm_point(xs[0])
         end = self.arm_point(x_end)
-        coeffs = np.vstack([start, end]) * self._scale  # (6, 3), the basis order
-        b0, b1, b2 = self._basis
-        return (np.column_stack([b0 @ coeffs, xs[:, 1:4]]), np.column_stack([b1 @ coeffs, xs[:, 5:8]]),
-                np.column_stack([b2 @ coeffs, xs[:, 9:12]]))
+        coeffs = np.concatenate([start, end]) * self._scale  # (6, 3), the basis order
+        out = np.empty((3, len(xs), 6))  # q, qd, qdd: the arm's three from the basis, the wrist's from xs
+        for k, basis in enumerate(self._basis):
+            out[k, :, :3] = basis @ coeffs
+            out[k, :, 3:] = xs[:, 1 + 4 * k:4 + 4 * k]
+        return out[0], out[1], out[2]
 
 
 def _at_path_ends(xs: np.ndarray) -> np.ndarray:

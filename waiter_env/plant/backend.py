@@ -70,19 +70,15 @@ class SimBackend:
 
     def track(self, q_ref, qd_ref, tau_ff) -> StepBlock:
         """k inner steps of tau_ff[i] + cascaded PD towards (q_ref[i], qd_ref[i]); arrays (k, 6)."""
+        plant, law = self.plant, self.pd.block_law(q_ref, qd_ref, tau_ff)
+        if law is not None and self._exact:  # the same law, its reference terms for the whole block at once
+            return self._block(*plant.step_feedback(*law))
         k = len(q_ref)
         out_q, out_qd, out_tau = np.empty((k, 6)), np.empty((k, 6)), np.empty((k, 6))
-        plant, law = self.plant, self.pd.block_law(q_ref, qd_ref, tau_ff)
-        if law is None or not self._exact:
-            for i in range(k):
-                q, qd = self._measured()
-                plant.step(tau_ff[i] + self.pd.torque(q_ref[i], qd_ref[i], q, qd))
-                out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
-        else:  # the same law, its reference terms computed for the whole block at once
-            offset, k_q, k_qd = law
-            for i in range(k):
-                plant.step(offset[i] - k_q * plant._q - k_qd * plant._qd)
-                out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
+        for i in range(k):
+            q, qd = self._measured()
+            plant.step(tau_ff[i] + self.pd.torque(q_ref[i], qd_ref[i], q, qd))
+            out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
         return self._block(out_q, out_qd, out_tau)
 
     def apply_torque(self, tau, n_steps: int) -> StepBlock:

@@ -209,6 +209,7 @@ class Plant:
         self.joints = list(range(6))
         self.tray_link = self._link_index("tray")
         self.cups = self._find_cups() if self.config.with_cups else CupBodies()
+        self._slide_list = self.cups.slide_joints.ravel().tolist()
         self._set_link_dynamics()
         self._check_friction_set()
         # Coulomb friction as the velocity motor's force bound (see the module docstring)
@@ -256,7 +257,7 @@ class Plant:
         """Switch off PyBullet's default motors on the cups' joints (the spherical joints' hold
         the cups upright otherwise): nothing but contact holds a cup."""
         c = self.client
-        slides = self.cups.slide_joints.ravel().tolist()
+        slides = self._slide_list
         if slides:
             c.setJointMotorControlArray(self.robot_id, slides, pb.VELOCITY_CONTROL, forces=[0.0] * len(slides))
         for link in self.cups.links if self.cup_rotation else []:
@@ -333,6 +334,39 @@ class Plant:
         self.steps += 1
         self._read_joints()
 
+    def step_feedback(self, offset_nm: np.ndarray, k_q, k_qd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """len(offset_nm) steps of the linear state feedback tau_i = offset_nm[i] - k_q q - k_qd qd
+        (``CascadedPD.block_law``), each as ``step`` takes it: the same float operations in the
+        same order, so the motion is bit-identical to ``step(offset_nm[i] - k_q * q - k_qd * qd)``
+        called step by step. The loop runs on Python floats, which for six joints costs about half
+        of numpy's per-call overhead (benchmarks/env.py). Returns q, qd and the applied
+        (saturated) torques after each step, (k, 6) each."""
+        robot, joints, cid, torque_mode = self.robot_id, self.joints, self._cid, pb.TORQUE_CONTROL
+        set_motors, step, read = pb.setJointMotorControlArray, pb.stepSimulation, pb.getJointStates
+        tau_max, viscous = self.tau_max_nm.tolist(), self.friction.viscous_nm_s_rad.tolist()
+        k_q, k_qd = (np.broadcast_to(k, (6,)).tolist() for k in (k_q, k_qd))
+        q, qd = self._q.tolist(), self._qd.tolist()
+        out_q, out_qd, out_tau = [], [], []
+        for row in np.asarray(offset_nm, float).tolist():
+            tau, net = [], []
+            for o, a, x, b, v, m, c in zip(row, k_q, q, k_qd, qd, tau_max, viscous):
+                t = o - a * x - b * v
+                t = m if t > m else -m if t < -m else t  # step's saturation, without min/max calls
+                tau.append(t)
+                net.append(t - c * v)
+            set_motors(robot, joints, torque_mode, forces=net, physicsClientId=cid)
+            step(physicsClientId=cid)
+            self.t_s += self.dt_s
+            states = read(robot, joints, physicsClientId=cid)
+            q, qd = [s[0] for s in states], [s[1] for s in states]
+            out_q.append(q)
+            out_qd.append(qd)
+            out_tau.append(tau)
+        self.steps += len(out_q)
+        if out_q:
+            self._q, self._qd, self.tau_applied_nm = np.array(q), np.array(qd), np.array(out_tau[-1])
+        return np.array(out_q).reshape(-1, 6), np.array(out_qd).reshape(-1, 6), np.array(out_tau).reshape(-1, 6)
+
     # --- readouts -----------------------------------------------------------------------------
     @property
     def saturated(self) -> np.ndarray:
@@ -381,12 +415,18 @@ class Plant:
 
     def _cup_slides(self) -> tuple[np.ndarray, np.ndarray]:
         """The slide joints' positions and velocities, each (n_cups, 3): the offsets in E."""
-        n = self.cups.count
-        if n == 0:
-            return np.zeros((0, 3)), np.zeros((0, 3))
-        states = pb.getJointStates(self.robot_id, self.cups.slide_joints.ravel().tolist(), physicsClientId=self._cid)
-        x, v = np.array([s[:2] for s in states]).T
-        return x.reshape(n, 3), v.reshape(n, 3)
+        states = self._cup_joint_states()
+        return (np.array([s[0] for s in states]).reshape(-1, 3),
+                np.array([s[1] for s in states]).reshape(-1, 3))
+
+    def _cup_offsets(self) -> np.ndarray:
+        """The slide joints' positions (n_cups, 3): the cups' offsets in E."""
+        return np.array([s[0] for s in self._cup_joint_states()]).reshape(-1, 3)
+
+    def _cup_joint_states(self) -> tuple:
+        if self.cups.count == 0:
+            return ()
+        return pb.getJointStates(self.robot_id, self._slide_list, physicsClientId=self._cid)
 
     def cup_slip_m(self) -> np.ndarray:
         """Each cup's slip since reset, (n_cups,) m: its displacement in the tray's plane (E's x-y)."""
@@ -412,12 +452,12 @@ class Plant:
     def cup_readouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """From one read of the cups' joints: positions in E (n_cups, 3) m, slip since reset in the
         tray's plane (n_cups,) m and fallen flags (n_cups,) bool."""
-        offset = self._cup_slides()[0]
+        offset = self._cup_offsets()
         pos = self.cups.start_E + offset
         fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
         if self.cup_rotation:
             fell |= self.cup_tilt_rad() > np.pi / 4  # tipped over
-        return pos, np.linalg.norm(offset[:, :2], axis=1), fell
+        return pos, np.sqrt((offset[:, :2] ** 2).sum(axis=1)), fell  # the in-plane norm
 
     def render(self, width: int = 480, height: int = 360, camera: Camera | None = None, *,
                target=None, distance: float | None = None, depth: bool = False):

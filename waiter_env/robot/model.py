@@ -164,7 +164,8 @@ class RobotModel:
         q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
         if q.ndim == 1:
             return self.rigid_body_torque(q, qd, qdd) + self.friction.torque(qd)
-        tau = np.array([pin.rnea(self.model, self.data, *k) for k in zip(q, qd, qdd)]).reshape(q.shape)
+        rnea, model, data = pin.rnea, self.model, self.data
+        tau = np.array([rnea(model, data, a, b, c) for a, b, c in zip(q, qd, qdd)]).reshape(q.shape)
         return tau + self.friction.torque(qd)
 
     def gravity_torque(self, q) -> np.ndarray:
@@ -230,12 +231,13 @@ class RobotModel:
         """
         pin.forwardKinematics(self.model, self.data, np.asarray(q, float), np.asarray(qd, float),
                               np.asarray(qdd, float))
-        pin.updateFramePlacements(self.model, self.data)
-        out = []
-        for f in self.cup_frames:
-            a = pin.getFrameClassicalAcceleration(self.model, self.data, f, pin.LOCAL).linear
-            out.append(a - self.data.oMf[f].rotation.T @ self.model.gravity.linear)
-        return np.array(out).reshape(-1, 3)
+        if not self.cup_frames:
+            return np.zeros((0, 3))
+        # every cup frame is the tray's rotation moved to a point: one gravity in E serves them all
+        R_IE = pin.updateFramePlacement(self.model, self.data, self.cup_frames[0]).rotation
+        g_E = R_IE.T @ self.model.gravity.linear
+        acceleration, model, data = pin.getFrameClassicalAcceleration, self.model, self.data
+        return np.array([acceleration(model, data, f, pin.LOCAL).linear - g_E for f in self.cup_frames])
 
 
 
