@@ -338,9 +338,9 @@ class Plant:
         """len(offset_nm) steps of the linear state feedback tau_i = offset_nm[i] - k_q q - k_qd qd
         (``CascadedPD.block_law``), each as ``step`` takes it: the same float operations in the
         same order, so the motion is bit-identical to ``step(offset_nm[i] - k_q * q - k_qd * qd)``
-        called step by step. The loop runs on Python floats, which for six joints costs about half
-        of numpy's per-call overhead (benchmarks/env.py). Returns q, qd and the applied
-        (saturated) torques after each step, (k, 6) each."""
+        called step by step. The loop runs on Python floats: for six joints they cost less than
+        numpy's per-call overhead, and a block of 25 spends a quarter less Python per step than
+        ``step`` does. Returns q, qd and the applied (saturated) torques after each step, (k, 6) each."""
         robot, joints, cid, torque_mode = self.robot_id, self.joints, self._cid, pb.TORQUE_CONTROL
         set_motors, step, read = pb.setJointMotorControlArray, pb.stepSimulation, pb.getJointStates
         tau_max, viscous = self.tau_max_nm.tolist(), self.friction.viscous_nm_s_rad.tolist()
