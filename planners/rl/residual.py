@@ -100,7 +100,14 @@ class ResidualConfig:
         time_cost_per_s, progress, slip_per_mm, stick_soft, stick_weight, success_bonus,
         failure_penalty: the training reward per step, r = progress ds - time_cost dt
             - slip_per_mm sum_i (slip_i increase / 1 mm) - stick_weight sum_i max(0, stick_i - stick_soft)
-            + success_bonus [success] - failure_penalty [failure].
+            + success_bonus [success] - failure_penalty [failure], a failure being the env's (a cup
+            slipped failure_slip_m or fell, a joint limit) or the stop at stop_slip_m.
+        stop_slip_m: training only (None: off): an episode ends as a failure (failure_penalty) when
+            a cup has slipped more than this from its start. The env's own failure is at
+            failure_slip_m (10 mm), and a cup that slips 1-10 mm fails the bench's success rule
+            (1 mm) while its only cost would be the success bonus, discounted by gamma over the
+            rest of the episode: at 1 mm the penalty lands on the steps that caused the slip.
+            The bench's episodes never stop here.
         max_steps: control steps per training episode.
         families: the training worlds' families, of "paper", "randomized", "uncertain".
         paper_probability, world_pool, new_world_probability: training worlds (module docstring).
@@ -124,6 +131,7 @@ class ResidualConfig:
     stick_weight: float = 0.5
     success_bonus: float = 10.0
     failure_penalty: float = 30.0
+    stop_slip_m: float | None = None
     max_steps: int = RESIDUAL_MAX_STEPS
     families: tuple[str, ...] = ("paper", "randomized")
     paper_probability: float = 0.3
@@ -157,6 +165,8 @@ class ResidualConfig:
         if not (self.lambda_boost >= 0 and len(self.boost_s) == 2 and 0.0 <= self.boost_s[0] < self.boost_s[1] <= 1.0):
             raise ValueError(f"lambda_boost must be >= 0 and boost_s increasing in [0, 1], got "
                              f"{self.lambda_boost}, {self.boost_s}")
+        if self.stop_slip_m is not None and not self.stop_slip_m > 0:
+            raise ValueError(f"stop_slip_m must be > 0 or None, got {self.stop_slip_m}")
         if self.horizon_steps < 3:
             raise ValueError(f"horizon_steps must be >= 3, got {self.horizon_steps}")
         for name in ("paper_probability", "new_world_probability"):
@@ -347,6 +357,14 @@ class WaiterResidualEnv(ControllerEnv):
 
     def _reset_options(self, reference: ResidualReference) -> dict:
         return {"wrist0_rad": reference.wrist0}
+
+    def step(self, action):
+        obs, r, term, trunc, info = super().step(action)
+        stop = self.cfg.stop_slip_m
+        if stop is not None and not term and float(np.max(info["cup_slip_m"], initial=0.0)) > stop:
+            r -= self.cfg.failure_penalty  # the episode ends here as a failure (stop_slip_m)
+            term, info = True, {**info, "failure": f"training stop: a cup slipped more than {stop * 1e3:g} mm"}
+        return obs, r, term, trunc, info
 
 
 # --- the trained policy in WaiterEnv -------------------------------------------------------

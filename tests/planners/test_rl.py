@@ -208,6 +208,34 @@ def test_residual_uncertain_family_hides_the_truth_and_plays_the_benchs_worlds()
         ResidualConfig(families=("uncertan",))
 
 
+def test_the_training_stop_ends_an_episode_as_a_failure_when_a_cup_slips_past_it():
+    """stop_slip_m: the first step whose largest slip exceeds it ends the episode with the failure
+    penalty (and the reward of the same step without it differs by exactly that); off by default."""
+    def play(cfg, steps=150):
+        env = WaiterResidualEnv(config=cfg, families=("uncertain",))
+        try:
+            env.reset(seed=4)
+            out = []
+            for _ in range(steps):
+                _, r, term, trunc, info = env.step(np.array([0.9, 0.0, 0.0], np.float32))  # the fastest clock
+                out.append((r, float(np.max(info["cup_slip_m"])), term, info.get("failure")))
+                if term or trunc:
+                    break
+            return out
+        finally:
+            env.close()
+
+    stop = 20e-6
+    free, stopped = play(ResidualConfig(families=("uncertain",))), play(ResidualConfig(stop_slip_m=stop))
+    k = next(i for i, (_, slip, _, _) in enumerate(free) if slip > stop)  # the step the stop should catch
+    assert not any(term for _, _, term, _ in free[:k + 1])  # without the stop the episode runs on
+    assert len(stopped) == k + 1 and stopped[-1][2] and stopped[-1][3].startswith("training stop")
+    assert [r for r, *_ in stopped[:k]] == pytest.approx([r for r, *_ in free[:k]], abs=1e-9)
+    assert stopped[-1][0] == pytest.approx(free[k][0] - ResidualConfig().failure_penalty, abs=1e-9)
+    with pytest.raises(ValueError, match="stop_slip_m must be > 0"):
+        ResidualConfig(stop_slip_m=0.0)
+
+
 # --- SB3 tooling ----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["scratch", "residual"])
 def test_module_form_ids_work_in_forkserver_subproc_workers(method):
