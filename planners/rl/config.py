@@ -55,6 +55,11 @@ class TrainConfig:
         net_arch: hidden layer sizes of the policy and value MLPs.
         learning_rate, n_steps (PPO rollout per worker), batch_size, n_epochs, gamma, gae_lambda,
             ent_coef, clip_range, log_std_init: SB3's PPO (SAC uses learning_rate, batch_size, gamma).
+        use_sde, sde_sample_freq: PPO's generalized state-dependent exploration: the noise is a
+            function of the policy's features, its matrix redrawn every sde_sample_freq steps (-1:
+            once per rollout), so it holds over many steps. An action the controller filters (the
+            residual's clock, with a pole at 4 rad/s) averages independent per-step noise away, and
+            held noise explores what the filtered rate does.
         failure_penalty: "scratch": the training env's failure penalty (EnvConfig.reward); WaiterEnv's
             10 is less than a clumsy attempt costs in slip and limit penalties, 100 makes failing the
             worst choice. Evaluation uses the env's default reward.
@@ -88,6 +93,8 @@ class TrainConfig:
     ent_coef: float = 0.0
     clip_range: float = 0.2
     log_std_init: float = -2.0
+    use_sde: bool = False
+    sde_sample_freq: int = -1
     failure_penalty: float = 100.0
     residual: ResidualConfig = field(default_factory=ResidualConfig)
     path: PathConfig = field(default_factory=PathConfig)
@@ -123,6 +130,12 @@ class TrainConfig:
                 raise TrainingError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.ent_coef >= 0:
             raise TrainingError(f"ent_coef must be >= 0, got {self.ent_coef}")
+        if not isinstance(self.use_sde, bool):
+            raise TrainingError(f"use_sde must be true or false, got {self.use_sde!r}")
+        if self.use_sde and self.algo != "ppo":
+            raise TrainingError("use_sde is PPO's (gSDE), not the algorithm " + repr(self.algo))
+        if not (self.sde_sample_freq == -1 or self.sde_sample_freq >= 1):
+            raise TrainingError(f"sde_sample_freq must be -1 (once per rollout) or >= 1, got {self.sde_sample_freq}")
         if self.pin_workers and not hasattr(os, "sched_setaffinity"):
             raise TrainingError("pin_workers needs Linux (os.sched_setaffinity), not available here")
 
@@ -165,7 +178,8 @@ class TrainResult:
 
 YAML_KEYS = {"n_timesteps": "total_steps", "n_envs": "n_envs", "n_steps": "n_steps", "batch_size": "batch_size",
              "n_epochs": "n_epochs", "gamma": "gamma", "gae_lambda": "gae_lambda", "learning_rate": "learning_rate",
-             "ent_coef": "ent_coef", "clip_range": "clip_range", "seed": "seed", "algo": "algo"}
+             "ent_coef": "ent_coef", "clip_range": "clip_range", "seed": "seed", "algo": "algo",
+             "use_sde": "use_sde", "sde_sample_freq": "sde_sample_freq"}
 # the YAML's key: rl-zoo3's plain id (registered by importing waiter_env and planners) or the module form
 YAML_ENV_IDS = {"waiter_env/Waiter-v0": "scratch", ENV_IDS["scratch"]: "scratch",
                 "WaiterResidual-v0": "residual", ENV_IDS["residual"]: "residual",
@@ -178,7 +192,8 @@ def config_from_hyperparams(path: str | Path, **overrides) -> TrainConfig:
     """A TrainConfig from a YAML in RL Baselines3 Zoo's layout (``planners/assets/*.yml``), the file
     ``python -m rl_zoo3.train -conf FILE`` reads too: one top-level key, the env id (it picks the
     method), with n_timesteps, n_envs, policy ("MlpPolicy"), normalize (false), n_steps,
-    batch_size, n_epochs, gamma, gae_lambda, learning_rate, ent_coef, clip_range, policy_kwargs
+    batch_size, n_epochs, gamma, gae_lambda, learning_rate, ent_coef, clip_range, use_sde,
+    sde_sample_freq, policy_kwargs
     ("dict(log_std_init=.., net_arch=dict(pi=[..], vf=[..]))") and env_kwargs, the env's
     constructor arguments: ``config`` (ResidualConfig's fields) for WaiterResidual-v0, (PathConfig's)
     for WaiterPath-v0;

@@ -32,6 +32,7 @@ def build_model(config: TrainConfig, venv):
         model = PPO("MlpPolicy", venv, learning_rate=config.learning_rate, n_steps=config.n_steps,
                     batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
                     gae_lambda=config.gae_lambda, ent_coef=config.ent_coef, clip_range=config.clip_range,
+                    use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq,
                     policy_kwargs={"net_arch": {"pi": arch, "vf": arch}, "log_std_init": config.log_std_init},
                     seed=config.seed, device="cpu", verbose=0, tensorboard_log=tb)
     else:

@@ -296,9 +296,34 @@ def test_hyperparams_yaml_gives_the_shipped_config_and_flags_override():
     assert cfg.method == "residual" and cfg.algo == "ppo" and isinstance(cfg.total_steps, int)
     assert cfg.net_arch == (64, 64) and cfg.log_std_init == -2.0 and cfg.n_envs == 2
     assert cfg.residual.theta_max_rad == 0.25
-    assert load_meta(SHIPPED_RESIDUAL_POLICY)["residual_config"] == json.loads(json.dumps(
-        __import__("dataclasses").asdict(cfg.residual)))  # the shipped policy was trained with it
+    # the shipped policy was trained with it (a field added since takes its default: stop_slip_m None)
+    assert ResidualConfig(**load_meta(SHIPPED_RESIDUAL_POLICY)["residual_config"]) == cfg.residual
     assert config_from_hyperparams(SHIPPED_HYPERPARAMS, total_steps=1000, seed=None).total_steps == 1000
+
+
+def test_gsde_from_the_yaml_holds_the_exploration_noise_for_sde_sample_freq_steps(tmp_path):
+    """use_sde / sde_sample_freq reach SB3's PPO: with the noise matrix drawn once, the stochastic
+    action's deviation from the mean is the same function of the state on every step, until the
+    next draw."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    path = tmp_path / "hp.yml"
+    path.write_text("WaiterResidual-v0:\n  use_sde: true\n  sde_sample_freq: 50\n")
+    cfg = config_from_hyperparams(path)
+    assert (cfg.use_sde, cfg.sde_sample_freq) == (True, 50) and not TrainConfig().use_sde
+    model = build_model(cfg, DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    assert model.use_sde and model.sde_sample_freq == 50
+    obs = np.array([[1.0, 0.0, 0.3]], np.float32)
+    model.policy.reset_noise()
+    held = [model.policy.predict(obs, deterministic=False)[0] for _ in range(3)]
+    assert held[0] == pytest.approx(held[1]) and held[1] == pytest.approx(held[2])
+    model.policy.reset_noise()
+    assert model.policy.predict(obs, deterministic=False)[0] != pytest.approx(held[0])
+    for bad, match in (({"sde_sample_freq": 0}, "sde_sample_freq must be -1"),
+                       ({"use_sde": "yes"}, "use_sde must be true or false"),
+                       ({"use_sde": True, "algo": "sac", "method": "scratch"}, "use_sde is PPO's")):
+        with pytest.raises(TrainingError, match=match):
+            TrainConfig(**bad)
 
 
 def test_the_scratch_yaml_gives_the_shipped_scratch_policys_config():
