@@ -326,6 +326,29 @@ def test_gsde_from_the_yaml_holds_the_exploration_noise_for_sde_sample_freq_step
             TrainConfig(**bad)
 
 
+def test_the_uncertain_residual_keeps_the_cups_where_its_reference_slides_one():
+    """planners/assets/residual_uncertain_ppo_waiter.zip, from its YAML's config, on a development
+    world of the bench's uncertain family (seed 11, world 3: mu 0.27, hidden): the reference (the
+    action held at zero) slides a cup past the 1 mm limit at the start, the policy carries it
+    within it, slower."""
+    from planners.bench import BenchConfig, draw_variants
+    from planners.bench.episode import run_episode_spec
+    from planners.rl.config import ASSETS
+
+    policy, yml = ASSETS / "residual_uncertain_ppo_waiter.zip", ASSETS / "residual_uncertain_ppo.yml"
+    cfg = config_from_hyperparams(yml)
+    assert ResidualConfig(**load_meta(policy)["residual_config"]) == cfg.residual and cfg.use_sde
+    config = BenchConfig(episodes=4, seed=11, families=("uncertain",), residual_policy=str(policy),
+                         methods=("rl-residual", "rl-residual-reference"), progress=False)
+    nominal = waiter_env.load_scenario()
+    world = draw_variants(config, nominal)[3]
+    assert world.true_mu < 0.28
+    reference = run_episode_spec(config, nominal, world, "rl-residual-reference")
+    learned = run_episode_spec(config, nominal, world, "rl-residual")
+    assert not reference.success and reference.max_slip_m > 1e-3
+    assert learned.success and learned.max_slip_m < 1e-3 and learned.t_e_s > 2.970
+
+
 def test_the_scratch_yaml_gives_the_shipped_scratch_policys_config():
     cfg = config_from_hyperparams(SHIPPED_SCRATCH_HYPERPARAMS)
     assert cfg.method == load_meta(SHIPPED_JERK_POLICY)["method"] == "scratch"
