@@ -335,7 +335,10 @@ class ResidualController:
 # --- the training env -----------------------------------------------------------------------
 class WaiterResidualEnv(ControllerEnv):
     """Residual RL on the TOPP-RA level-tray motion (module docstring) over WaiterEnv's worlds
-    (``interface.ControllerEnv``); a world's TOPP-RA reference costs about a second.
+    (``interface.ControllerEnv``); a world's TOPP-RA reference costs about a second. The reward is
+    ``interface.shaped_reward``'s; with ``config.stop_slip_m`` an episode also ends as a failure
+    (``failure_penalty``) on the step a cup's slip, measured by the plant, passes it: the reward
+    reads the truth, the observation never does.
 
     Args:
         scenario: the nominal scenario TOML (default: the paper's).
