@@ -208,6 +208,34 @@ def test_residual_uncertain_family_hides_the_truth_and_plays_the_benchs_worlds()
         ResidualConfig(families=("uncertan",))
 
 
+def test_the_training_stop_ends_an_episode_as_a_failure_when_a_cup_slips_past_it():
+    """stop_slip_m: the first step whose largest slip exceeds it ends the episode with the failure
+    penalty (and the reward of the same step without it differs by exactly that); off by default."""
+    def play(cfg, steps=150):
+        env = WaiterResidualEnv(config=cfg, families=("uncertain",))
+        try:
+            env.reset(seed=4)
+            out = []
+            for _ in range(steps):
+                _, r, term, trunc, info = env.step(np.array([0.9, 0.0, 0.0], np.float32))  # the fastest clock
+                out.append((r, float(np.max(info["cup_slip_m"])), term, info.get("failure")))
+                if term or trunc:
+                    break
+            return out
+        finally:
+            env.close()
+
+    stop = 20e-6
+    free, stopped = play(ResidualConfig(families=("uncertain",))), play(ResidualConfig(stop_slip_m=stop))
+    k = next(i for i, (_, slip, _, _) in enumerate(free) if slip > stop)  # the step the stop should catch
+    assert not any(term for _, _, term, _ in free[:k + 1])  # without the stop the episode runs on
+    assert len(stopped) == k + 1 and stopped[-1][2] and stopped[-1][3].startswith("training stop")
+    assert [r for r, *_ in stopped[:k]] == pytest.approx([r for r, *_ in free[:k]], abs=1e-9)
+    assert stopped[-1][0] == pytest.approx(free[k][0] - ResidualConfig().failure_penalty, abs=1e-9)
+    with pytest.raises(ValueError, match="stop_slip_m must be > 0"):
+        ResidualConfig(stop_slip_m=0.0)
+
+
 # --- SB3 tooling ----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["scratch", "residual"])
 def test_module_form_ids_work_in_forkserver_subproc_workers(method):
@@ -268,9 +296,57 @@ def test_hyperparams_yaml_gives_the_shipped_config_and_flags_override():
     assert cfg.method == "residual" and cfg.algo == "ppo" and isinstance(cfg.total_steps, int)
     assert cfg.net_arch == (64, 64) and cfg.log_std_init == -2.0 and cfg.n_envs == 2
     assert cfg.residual.theta_max_rad == 0.25
-    assert load_meta(SHIPPED_RESIDUAL_POLICY)["residual_config"] == json.loads(json.dumps(
-        __import__("dataclasses").asdict(cfg.residual)))  # the shipped policy was trained with it
+    # the shipped policy was trained with it (a field added since takes its default: stop_slip_m None)
+    assert ResidualConfig(**load_meta(SHIPPED_RESIDUAL_POLICY)["residual_config"]) == cfg.residual
     assert config_from_hyperparams(SHIPPED_HYPERPARAMS, total_steps=1000, seed=None).total_steps == 1000
+
+
+def test_gsde_from_the_yaml_holds_the_exploration_noise_for_sde_sample_freq_steps(tmp_path):
+    """use_sde / sde_sample_freq reach SB3's PPO: with the noise matrix drawn once, the stochastic
+    action's deviation from the mean is the same function of the state on every step, until the
+    next draw."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    path = tmp_path / "hp.yml"
+    path.write_text("WaiterResidual-v0:\n  use_sde: true\n  sde_sample_freq: 50\n")
+    cfg = config_from_hyperparams(path)
+    assert (cfg.use_sde, cfg.sde_sample_freq) == (True, 50) and not TrainConfig().use_sde
+    model = build_model(cfg, DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    assert model.use_sde and model.sde_sample_freq == 50
+    obs = np.array([[1.0, 0.0, 0.3]], np.float32)
+    model.policy.reset_noise()
+    held = [model.policy.predict(obs, deterministic=False)[0] for _ in range(3)]
+    assert held[0] == pytest.approx(held[1]) and held[1] == pytest.approx(held[2])
+    model.policy.reset_noise()
+    assert model.policy.predict(obs, deterministic=False)[0] != pytest.approx(held[0])
+    for bad, match in (({"sde_sample_freq": 0}, "sde_sample_freq must be -1"),
+                       ({"use_sde": "yes"}, "use_sde must be true or false"),
+                       ({"use_sde": True, "algo": "sac", "method": "scratch"}, "use_sde is PPO's")):
+        with pytest.raises(TrainingError, match=match):
+            TrainConfig(**bad)
+
+
+def test_the_uncertain_residual_keeps_the_cups_where_its_reference_slides_one():
+    """planners/assets/residual_uncertain_ppo_waiter.zip, from its YAML's config, on a development
+    world of the bench's uncertain family (seed 11, world 3: mu 0.27, hidden): the reference (the
+    action held at zero) slides a cup past the 1 mm limit at the start, the policy carries it
+    within it, slower."""
+    from planners.bench import BenchConfig, draw_variants
+    from planners.bench.episode import run_episode_spec
+    from planners.rl.config import ASSETS
+
+    policy, yml = ASSETS / "residual_uncertain_ppo_waiter.zip", ASSETS / "residual_uncertain_ppo.yml"
+    cfg = config_from_hyperparams(yml)
+    assert ResidualConfig(**load_meta(policy)["residual_config"]) == cfg.residual and cfg.use_sde
+    config = BenchConfig(episodes=4, seed=11, families=("uncertain",), residual_policy=str(policy),
+                         methods=("rl-residual", "rl-residual-reference"), progress=False)
+    nominal = waiter_env.load_scenario()
+    world = draw_variants(config, nominal)[3]
+    assert world.true_mu < 0.28
+    reference = run_episode_spec(config, nominal, world, "rl-residual-reference")
+    learned = run_episode_spec(config, nominal, world, "rl-residual")
+    assert not reference.success and reference.max_slip_m > 1e-3
+    assert learned.success and learned.max_slip_m < 1e-3 and learned.t_e_s > 2.970
 
 
 def test_the_scratch_yaml_gives_the_shipped_scratch_policys_config():
