@@ -273,6 +273,9 @@ SOURCES: dict[str, Source] = {
     "uncertain_rl_2": bench("uncertain_rl_2", (*UNCERTAIN, "--seed", "2", "--methods", "rl,rl-reference,toppra,naive")),
     "uncertain_residual_2": bench("uncertain_residual_2",
                                   (*UNCERTAIN, "--seed", "2", "--methods", "rl-residual,rl-residual-reference")),
+    "uncertain_residual_trained_2": bench("uncertain_residual_trained_2", (
+        *UNCERTAIN, "--seed", "2", "--methods", "rl-residual",
+        "--residual-policy", "planners/assets/residual_uncertain_ppo_waiter.zip")),
 }
 
 
@@ -473,10 +476,11 @@ def _quotes() -> list[Quote]:
                     column="mean t_e / oracle"),
               Quote(f"uncertain seed 0, {method}: max slip (mm)", R, "uncertain_0", col(method, "max_slip_mm"), row=row,
                     column="max slip")]
-    for source, methods in (("uncertain_rl_2", ("rl", "rl-reference", "toppra", "naive")),
-                            ("uncertain_residual_2", ("rl-residual", "rl-residual-reference"))):
+    for source, methods, row_tail in (("uncertain_rl_2", ("rl", "rl-reference", "toppra", "naive"), r" \|"),
+                                      ("uncertain_residual_2", ("rl-residual", "rl-residual-reference"), r" \|"),
+                                      ("uncertain_residual_trained_2", ("rl-residual",), r", `--residual-policy [^|]*\| the same")):
         for method in methods:  # the uncertain family's table with every row (seed 2)
-            row = rf"^\| `{re.escape(method)}` \|"
+            row = rf"^\| `{re.escape(method)}`{row_tail}"
             q += [Quote(f"uncertain seed 2, {method}: success (%)", R, source, col(method, "success_rate", 100),
                         row=row, column="success"),
                   Quote(f"uncertain seed 2, {method}: mean t_e", R, source, col(method, "t_e_mean_s"), row=row,
@@ -594,7 +598,8 @@ def main(argv: list[str] | None = None) -> int:
     tier.add_argument("--full", action="store_true", help="also the 40-world benches")
     parser.add_argument("--bench", action="append", default=[], metavar="LABEL=DIR",
                         help="read a bench's bench.csv from DIR instead of running it (labels: uncertain_0, "
-                             "uncertain_2, uncertain_mpc_0, uncertain_mpc_2, uncertain_rl_2, uncertain_residual_2)")
+                             "uncertain_2, uncertain_mpc_0, uncertain_mpc_2, uncertain_rl_2, uncertain_residual_2, "
+                             "uncertain_residual_trained_2)")
     parser.add_argument("--only", default=None, metavar="SOURCES",
                         help="comma-separated measurements to run, whatever the tier (e.g. mpc,busload_0.4)")
     parser.add_argument("--root", type=Path, default=ROOT, help="where README.md and docs/ are (default: the repo)")
