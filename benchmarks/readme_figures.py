@@ -273,9 +273,9 @@ SOURCES: dict[str, Source] = {
     "uncertain_rl_2": bench("uncertain_rl_2", (*UNCERTAIN, "--seed", "2", "--methods", "rl,rl-reference,toppra,naive")),
     "uncertain_residual_2": bench("uncertain_residual_2",
                                   (*UNCERTAIN, "--seed", "2", "--methods", "rl-residual,rl-residual-reference")),
-    "uncertain_residual_trained_2": bench("uncertain_residual_trained_2", (
+    "uncertain_residual_told_2": bench("uncertain_residual_told_2", (
         *UNCERTAIN, "--seed", "2", "--methods", "rl-residual",
-        "--residual-policy", "planners/assets/residual_uncertain_ppo_waiter.zip")),
+        "--residual-policy", "planners/assets/residual_ppo_waiter.zip")),
 }
 
 
@@ -478,7 +478,7 @@ def _quotes() -> list[Quote]:
                     column="max slip")]
     for source, methods, row_tail in (("uncertain_rl_2", ("rl", "rl-reference", "toppra", "naive"), r" \|"),
                                       ("uncertain_residual_2", ("rl-residual", "rl-residual-reference"), r" \|"),
-                                      ("uncertain_residual_trained_2", ("rl-residual",), r", `--residual-policy [^|]*\| the same")):
+                                      ("uncertain_residual_told_2", ("rl-residual",), r", `--residual-policy [^|]*\| the same")):
         for method in methods:  # the uncertain family's table with every row (seed 2)
             row = rf"^\| `{re.escape(method)}`{row_tail}"
             q += [Quote(f"uncertain seed 2, {method}: success (%)", R, source, col(method, "success_rate", 100),
@@ -599,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bench", action="append", default=[], metavar="LABEL=DIR",
                         help="read a bench's bench.csv from DIR instead of running it (labels: uncertain_0, "
                              "uncertain_2, uncertain_mpc_0, uncertain_mpc_2, uncertain_rl_2, uncertain_residual_2, "
-                             "uncertain_residual_trained_2)")
+                             "uncertain_residual_told_2)")
     parser.add_argument("--only", default=None, metavar="SOURCES",
                         help="comma-separated measurements to run, whatever the tier (e.g. mpc,busload_0.4)")
     parser.add_argument("--root", type=Path, default=ROOT, help="where README.md and docs/ are (default: the repo)")

@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the rl and rl-reference methods' policy zip (default: the shipped from-scratch PPO on "
                         "WaiterPath-v0)")
     p.add_argument("--residual-policy", type=Path, default=None,
-                   help="the rl-residual method's policy zip (default: the shipped residual PPO)")
+                   help="the rl-residual method's policy zip for every family (default: the shipped residual "
+                        "PPO; on the uncertain family the one trained there)")
     add_scenario_option(p, "nominal scenario")
     p.add_argument("--families", default="paper,randomized",
                    help="comma-separated scenario families: paper, randomized, uncertain (default paper,randomized)")

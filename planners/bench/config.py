@@ -30,7 +30,7 @@ class BenchConfig:
     seed: int = 0
     policy: str | None = None
     scenario: str = str(PAPER_SCENARIO)
-    residual_policy: str | None = None  # rl-residual's policy zip (None: the shipped one)
+    residual_policy: str | None = None  # rl-residual's policy zip (None: the shipped one for each family)
     families: tuple[str, ...] = DEFAULT_FAMILIES
     methods: tuple[str, ...] = METHODS
     mu_spread: float = 0.15

@@ -165,7 +165,7 @@ def run_episode_spec(config: BenchConfig, nominal: Scenario, v: Variant, method:
         env = make_bench_env(true, controller_model(known, Path(tmp) / "controller.json"), config.max_steps)
         try:
             told = oracle_scenario(known, true) if method == "oracle" else None  # a validated copy: ~20 ms
-            policy, options = methods.policy(method, known, env.unwrapped, told)
+            policy, options = methods.policy(method, known, env.unwrapped, told, v.family)
             if isinstance(policy, Exception):
                 episode = failed_episode(method, v, f"no motion: {policy}")
             else:

@@ -42,17 +42,20 @@ class Methods:
             self._models["rl"] = load_model(self.rl_path)
         return self._models["rl"]
 
-    @property
-    def residual_path(self):
-        from ..rl import SHIPPED_RESIDUAL_POLICY
-        return self.config.residual_policy or SHIPPED_RESIDUAL_POLICY
+    def residual_path(self, family: str):
+        """rl-residual's policy for a family: ``--residual-policy``, or the shipped one trained for
+        it (on the uncertain family, where nothing is told, the one trained there)."""
+        from ..rl import SHIPPED_RESIDUAL_POLICY, SHIPPED_UNCERTAIN_RESIDUAL_POLICY
+        if self.config.residual_policy:
+            return self.config.residual_policy
+        return SHIPPED_UNCERTAIN_RESIDUAL_POLICY if family == "uncertain" else SHIPPED_RESIDUAL_POLICY
 
-    @property
-    def _residual_model(self):
-        if "rl-residual" not in self._models:
+    def _residual_model(self, path):
+        key = ("rl-residual", str(path))
+        if key not in self._models:
             from ..rl import load_model
-            self._models["rl-residual"] = load_model(self.residual_path)
-        return self._models["rl-residual"]
+            self._models[key] = load_model(path)
+        return self._models[key]
 
     @property
     def naive_T(self) -> float:
@@ -89,9 +92,11 @@ class Methods:
             self._plans.popitem(last=False)
         return value
 
-    def policy(self, method: str, known: Scenario, env: WaiterEnv, oracle: Scenario | None = None):
+    def policy(self, method: str, known: Scenario, env: WaiterEnv, oracle: Scenario | None = None,
+               family: str = "paper"):
         """(policy, reset options), or a WaiterError if the method has no motion for ``known``;
-        ``oracle``: what the oracle is told (``oracle_scenario``; default ``known``)."""
+        ``oracle``: what the oracle is told (``oracle_scenario``; default ``known``); ``family``:
+        the draw's, which picks rl-residual's policy (``residual_path``)."""
         from waiter_env.env.policies import PlannedTrajectoryPolicy
 
         from ..rl import RLPolicy
@@ -110,8 +115,9 @@ class Methods:
             traj = self._cached("toppra", known, self._toppra)
             if isinstance(traj, Exception):
                 return traj, None
-            model = self._residual_model if method == "rl-residual" else ReferenceAction()
-            policy = residual_policy(env, known, self.residual_path, model, traj)
+            path = self.residual_path(family)
+            model = self._residual_model(path) if method == "rl-residual" else ReferenceAction()
+            policy = residual_policy(env, known, path, model, traj)
             return policy, policy.reset_options()
         traj = self.motion(method, known, oracle or known)
         if isinstance(traj, Exception):

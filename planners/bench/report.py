@@ -67,7 +67,8 @@ KNEW = {  # what each method is told, beside what the env observes (docs/env.md)
           "state, each cup's slip since the start)",
     "rl-reference": "rl's interface alone (its action held at zero: the rest-to-rest clock and the tilt rule), "
                     "open loop",
-    "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu",
+    "rl-residual": "what the env observes, on TOPP-RA's reference at the known mu; the policy trained where "
+                   "mu and the cups are told, on the uncertain family the one trained there (or --residual-policy)",
     "rl-residual-reference": "rl-residual's reference alone (its action held at zero), open loop",
     "naive": "the nominal scenario, open loop",
 }

@@ -327,20 +327,26 @@ def test_gsde_from_the_yaml_holds_the_exploration_noise_for_sde_sample_freq_step
 
 
 def test_the_uncertain_residual_keeps_the_cups_where_its_reference_slides_one():
-    """planners/assets/residual_uncertain_ppo_waiter.zip, from its YAML's config, on a development
-    world of the bench's uncertain family (seed 11, world 3: mu 0.27, hidden): the reference (the
-    action held at zero) slides a cup past the 1 mm limit at the start, the policy carries it
-    within it, slower."""
+    """planners/assets/residual_uncertain_ppo_waiter.zip, from its YAML's config, the bench's
+    rl-residual on the uncertain family by default, on a development world of that family (seed
+    11, world 3: mu 0.27, hidden): the reference (the action held at zero) slides a cup past the
+    1 mm limit at the start, the policy carries it within it, slower."""
     from planners.bench import BenchConfig, draw_variants
     from planners.bench.episode import run_episode_spec
-    from planners.rl.config import ASSETS
+    from planners.bench.methods import Methods
+    from planners.rl.config import ASSETS, SHIPPED_RESIDUAL_POLICY
 
     policy, yml = ASSETS / "residual_uncertain_ppo_waiter.zip", ASSETS / "residual_uncertain_ppo.yml"
     cfg = config_from_hyperparams(yml)
     assert ResidualConfig(**load_meta(policy)["residual_config"]) == cfg.residual and cfg.use_sde
-    config = BenchConfig(episodes=4, seed=11, families=("uncertain",), residual_policy=str(policy),
+    config = BenchConfig(episodes=4, seed=11, families=("uncertain",),
                          methods=("rl-residual", "rl-residual-reference"), progress=False)
     nominal = waiter_env.load_scenario()
+    methods = Methods(config, nominal)
+    assert methods.residual_path("uncertain") == policy
+    assert methods.residual_path("paper") == methods.residual_path("randomized") == SHIPPED_RESIDUAL_POLICY
+    told = str(SHIPPED_RESIDUAL_POLICY)  # --residual-policy serves every family
+    assert Methods(BenchConfig(residual_policy=told), nominal).residual_path("uncertain") == told
     world = draw_variants(config, nominal)[3]
     assert world.true_mu < 0.28
     reference = run_episode_spec(config, nominal, world, "rl-residual-reference")
