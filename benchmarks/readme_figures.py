@@ -476,9 +476,10 @@ def _quotes() -> list[Quote]:
                     column="mean t_e / oracle"),
               Quote(f"uncertain seed 0, {method}: max slip (mm)", R, "uncertain_0", col(method, "max_slip_mm"), row=row,
                     column="max slip")]
+    told_row = r", `--residual-policy [^|]*\| the same"  # the told worlds' residual on this family
     for source, methods, row_tail in (("uncertain_rl_2", ("rl", "rl-reference", "toppra", "naive"), r" \|"),
                                       ("uncertain_residual_2", ("rl-residual", "rl-residual-reference"), r" \|"),
-                                      ("uncertain_residual_told_2", ("rl-residual",), r", `--residual-policy [^|]*\| the same")):
+                                      ("uncertain_residual_told_2", ("rl-residual",), told_row)):
         for method in methods:  # the uncertain family's table with every row (seed 2)
             row = rf"^\| `{re.escape(method)}`{row_tail}"
             q += [Quote(f"uncertain seed 2, {method}: success (%)", R, source, col(method, "success_rate", 100),

@@ -56,8 +56,9 @@ neither torch nor PyBullet.
 from waiter_env.lazy import exports_of, lazy_exports
 
 _EXPORTS = exports_of({
-    ".config": ("ALGORITHMS", "METHODS", "ENV_IDS", "ASSETS", "SHIPPED_POLICY", "SHIPPED_RESIDUAL_POLICY", "SHIPPED_UNCERTAIN_RESIDUAL_POLICY",
-                "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS", "SHIPPED_PATH_HYPERPARAMS", "SHIPPED_JERK_POLICY",
+    ".config": ("ALGORITHMS", "METHODS", "ENV_IDS", "ASSETS", "SHIPPED_POLICY", "SHIPPED_RESIDUAL_POLICY",
+                "SHIPPED_UNCERTAIN_RESIDUAL_POLICY", "SHIPPED_HYPERPARAMS", "SHIPPED_SCRATCH_HYPERPARAMS",
+                "SHIPPED_PATH_HYPERPARAMS", "SHIPPED_JERK_POLICY",
                 "TrainingError", "require_rl", "TrainConfig", "TrainResult", "config_from_hyperparams"),
     ".envs": ("observation_scale", "ScaledObservation", "SuccessInfo", "scratch_wrapper", "make_env", "vector_env",
               "eval_env"),
