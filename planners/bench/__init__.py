@@ -15,8 +15,9 @@ Methods, all played in WaiterEnv's "jerk" mode on the same plant:
            mu range, replayed the same way (its s_ddot jumps: the env's jerk limit rounds them off);
   rl       the from-scratch RL policy (default: the shipped PPO, ``planners.rl.SHIPPED_POLICY``);
   rl-residual  residual RL on TOPP-RA's motion at the known mu (``planners.rl.residual``): the
-           trained policy (default ``planners.rl.SHIPPED_RESIDUAL_POLICY``) tilts the tray and
-           scales the timing of that reference;
+           trained policy (default ``planners.rl.SHIPPED_RESIDUAL_POLICY``, on the uncertain
+           family ``SHIPPED_UNCERTAIN_RESIDUAL_POLICY``, trained there) tilts the tray and scales
+           the timing of that reference;
   rl-residual-reference  the same controller with the action held at zero: what the trained
            residual starts from (TOPP-RA's timing, 10 % faster after the start, with the tilt rule),
            its config from the rl-residual policy's sidecar; it needs no torch;
