@@ -9,12 +9,15 @@ the torque mode's overhead, and both against raw ``stepSimulation`` calls (as be
 Resets (issue 14): resets per second and the growth of the process's resident memory per 1000
 resets (after 50 warm-up resets), for the default env and the randomized one (a new world, truth
 and URDF each reset). Target: 5000 resets grow RSS by < 2 MB, i.e. < 0.4 MB per 1000.
-Prints one JSON object as its last line. Target (issue 5): overhead <= 1.25.
+Prints one JSON object as its last line and exits 1, naming each, if a target is missed (issue
+31): overhead_jerk <= 1.10, a reset of the default env <= 4.4 ms, and RSS growth < 0.4 MB per 1000
+resets.
 """
 from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -108,7 +111,22 @@ def reset_figures(scenario, config: EnvConfig, n: int = RESETS) -> dict:
     return {"resets_per_s": round(n / wall, 1), "rss_growth_mb_per_1000_resets": round(grown * 1000 / n, 3)}
 
 
-def main() -> None:
+def missed_targets(result: dict) -> list[str]:
+    """The targets this run missed, each as a line with its figure."""
+    misses = []
+    if result["overhead_jerk"] > 1.10:
+        misses.append(f"overhead_jerk {result['overhead_jerk']} > 1.10")
+    reset_ms = 1e3 / result["default_resets_per_s"]
+    if reset_ms > 4.4:
+        misses.append(f"a reset of the default env takes {reset_ms:.2f} ms > 4.4 ms")
+    for name in ("default", "randomized"):
+        growth = result[f"{name}_rss_growth_mb_per_1000_resets"]
+        if growth >= 0.4:
+            misses.append(f"{name} env: RSS grows {growth} MB per 1000 resets >= 0.4")
+    return misses
+
+
+def main() -> int:
     scenario = load_scenario()
     resets = {name: reset_figures(scenario, config) for name, config in
               (("default", EnvConfig()), ("randomized", EnvConfig(randomize=RandomizeConfig())))}
@@ -143,7 +161,11 @@ def main() -> None:
         print(f"{name} env: {figures['resets_per_s']} resets/s, RSS +{figures['rss_growth_mb_per_1000_resets']} MB "
               f"per 1000 resets")
     print(json.dumps(result))
+    misses = missed_targets(result)
+    for miss in misses:
+        print(f"benchmarks/env.py: target missed: {miss}", file=sys.stderr)
+    return 1 if misses else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

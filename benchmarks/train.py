@@ -14,7 +14,7 @@ The two are measured in interleaved pairs (1 worker, then 2 workers, --repeats t
 the machine's speed drifts by more than the difference sought: each pair's ratio compares runs a
 minute apart. Prints one JSON object as its last line: steps_per_s_1, steps_per_s_2 (medians),
 ratio = the median of the pairs' ratios, the second over the first (target >= 1.7 on two
-otherwise idle cores), ratios (each pair's), rollout_steps_per_s_1/_2 (the workers
+otherwise idle cores; exits 1 below it), ratios (each pair's), rollout_steps_per_s_1/_2 (the workers
 alone under seeded random actions: the Amdahl picture), update_fraction_1 (the share of the
 1-worker time not spent stepping envs), the cores seen and the 1-minute load average before
 and after (other processes on the machine lower the ratio: quote it with the load).
@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -33,6 +34,7 @@ from planners.rl import TrainConfig, train, vector_env
 from planners.rl.residual import ResidualConfig
 
 N_STEPS = 1024  # rollout length per worker
+TARGET_RATIO = 1.7  # issue 14: 2 workers' steps/s over 1 worker's, pinned
 
 
 def config(n_envs: int, steps: int, pin: bool = True) -> TrainConfig:
@@ -59,7 +61,7 @@ def rollout_throughput(n_envs: int, steps: int, pin: bool) -> float:
         venv.close()
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=16384, help="env steps per measured run (default 16384)")
     parser.add_argument("--repeats", type=int, default=3, help="(1 worker, 2 workers) pairs, interleaved (default 3)")
@@ -81,7 +83,13 @@ def main() -> None:
                       "cpu_count": os.cpu_count(), "load_average_1min_before": round(load_before, 2),
                       "load_average_1min_after": round(os.getloadavg()[0], 2), "steps": steps,
                       "repeats": len(pairs), "pin_workers": pin}))
+    ratio = float(np.median(ratios))
+    if ratio < TARGET_RATIO:
+        print(f"benchmarks/train.py: target missed: 2 workers train {ratio:.3f}x as fast as 1, "
+              f"< {TARGET_RATIO} (load average {os.getloadavg()[0]:.2f}: other load lowers it)", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
