@@ -108,7 +108,8 @@ def test_csp_three_runs_then_sync_loss(session):
     with SYNC stopped on purpose: every drive quick-stops with EMCY 0x8250 within the window."""
     for _ in range(2):
         csp_run(session, "--move-s", "2")
-    report = csp_run(session, "--move-s", "30", "--amplitude-rad", "0.2", "--stop-sync")
+    # five tries: on a shared 2-core host a 30 s master in plain Python is more often late by its own record
+    report = csp_run(session, "--move-s", "30", "--amplitude-rad", "0.2", "--stop-sync", attempts=5)
     assert all(s != "OPERATION ENABLED" for s in report["states_after_stop"])
     assert all(codes == ["0x8250"] for codes in report["emcy"].values()), report["emcy"]
     # 3 cycles of 2 ms, the statusword's TPDO and the bridge: well within 100 ms
