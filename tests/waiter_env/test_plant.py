@@ -95,6 +95,26 @@ def test_same_seed_same_torques_bit_identical(scenario, model, rng):
     assert np.array_equal(first, second)
 
 
+def test_a_reset_after_cups_fell_to_the_floor_moves_as_a_new_plant(scenario, model, rng):
+    """A reset reloads the robot into the same world: after a run that threw every cup onto the
+    floor (new contacts, new broadphase pairs), the arm and the cups move bit-identically to a new
+    plant's, and the world holds the floor and one robot."""
+    g = model.gravity_torque(default_start(scenario))
+    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    with Plant(scenario) as fresh:
+        expected = run_torques(fresh, 3, taus)
+    with Plant(scenario) as plant:
+        touched_floor = False
+        for i in range(3000):
+            plant.step(g + np.array([200.0, -300.0, 100.0, 50.0, 50.0, 50.0]))
+            if i % 100 == 0:
+                touched_floor |= bool(plant.client.getContactPoints(plant.robot_id, plant.floor_id))
+        assert touched_floor and plant.cup_fell().all()
+        again = run_torques(plant, 3, taus)
+        assert plant.client.getNumBodies() == 2
+    assert np.abs(expected[:6] - default_start(scenario)).max() > 1e-3 and np.array_equal(expected, again)
+
+
 def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render(scenario, model, rng):
     """Visual shapes only draw: a plant built without them (the env with no render_mode) resets
     faster and moves the arm and the cups exactly as one with them."""

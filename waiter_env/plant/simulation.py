@@ -173,6 +173,7 @@ class Plant:
         self._use_world(scenario)
         self._rng = np.random.default_rng(0)
         self.client = connect(pb.GUI if config.gui else pb.DIRECT)
+        self.robot_id: int | None = None  # no robot in the world yet: the first reset builds it
         self._cid = self.client._client
         self.q0 = np.array(default_start(scenario) if q0 is None else q0, float)
         self.reset()
@@ -195,15 +196,20 @@ class Plant:
                                              rotation=self.cup_rotation)
 
     def _build(self) -> None:
+        """Load the robot into the world: an empty one with the floor on the first call, and after
+        that the same world with the last robot removed (``reset``)."""
         c = self.client
-        c.resetSimulation()
+        if self.robot_id is None:
+            c.resetSimulation()
+            floor = c.createCollisionShape(pb.GEOM_PLANE)
+            self.floor_id = c.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])
+        else:
+            c.removeBody(self.robot_id)
         c.setGravity(0.0, 0.0, -self.scenario.plant.gravity_m_s2)
         c.setTimeStep(self.dt_s)
         c.setPhysicsEngineParameter(numSolverIterations=self.config.solver_iterations,
                                     enableConeFriction=1, deterministicOverlappingPairs=1,
                                     numSubSteps=0, enableFileCaching=0)
-        floor = c.createCollisionShape(pb.GEOM_PLANE)
-        self.floor_id = c.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])
         self.robot_id = self._load_robot()
         self._indices = self._read_indices()
         self.joints = list(range(6))
@@ -294,12 +300,16 @@ class Plant:
 
     # --- state --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, q0=None) -> None:
-        """Rebuild the world at rest at q0 (default: the last q0), with the cups on the tray.
+        """Back at rest at q0 (default: the last q0), with the cups on the tray.
 
-        A rebuild (about 10 ms) is bit-exact whatever ran before. ``restoreState`` is not: it
-        keeps the broadphase pairs that a run created (a cup that touched the floor, say), and
-        the solver then visits contacts in another order. ``seed`` seeds the measurement noise;
-        the physics itself is deterministic.
+        The robot (its links and cups) is removed from the world and loaded again; the floor, the
+        world's only other body, is static and stays. That is bit-exact whatever ran before: the
+        body takes its contact manifolds and broadphase pairs with it, and PyBullet sorts the
+        pairs that remain (``deterministicOverlappingPairs``), so a reset plant moves as a new one
+        does (tests/waiter_env/test_plant.py). It costs half of ``resetSimulation`` and a new floor.
+        ``restoreState`` is not bit-exact: it keeps the pairs that a run created (a cup that
+        touched the floor, say), and the solver then visits contacts in another order. ``seed``
+        seeds the measurement noise; the physics itself is deterministic.
         """
         if q0 is not None:
             self.q0 = np.array(q0, float)
@@ -312,7 +322,7 @@ class Plant:
 
     def _set_joints(self, q: np.ndarray, qd: np.ndarray) -> None:
         for j in self.joints:
-            self.client.resetJointState(self.robot_id, j, q[j], qd[j])
+            pb.resetJointState(self.robot_id, j, q[j], qd[j], physicsClientId=self._cid)
 
     def _read_joints(self) -> None:
         states = pb.getJointStates(self.robot_id, self.joints, physicsClientId=self._cid)
