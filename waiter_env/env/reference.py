@@ -10,6 +10,7 @@ Near the ends of the path, where s is pinned, it falls back to the IK at every s
 """
 from __future__ import annotations
 
+import bisect
 import math
 from types import SimpleNamespace
 
@@ -21,6 +22,7 @@ from ..robot.wrist_ik import elbow_cosine, ik_acceleration, ik_position, ik_velo
 from ..trajectory import joint_trajectory, path_out_of_reach
 
 MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, acos=math.acos, sqrt=math.sqrt)
+_WRIST_COLUMNS = [1, 2, 3, 5, 6, 7, 9, 10, 11]  # q4..q6, their rates and accelerations in the chain state x
 # quintic Hermite basis in tau = t/h, coefficients of tau^0..tau^5 for (p0, h v0, h^2 a0, p1, h v1, h^2 a1)
 _BASIS = np.array([[1, 0, 0, -10, 15, -6], [0, 1, 0, -6, 8, -3], [0, 0, 0.5, -1.5, 1.5, -0.5],
                    [0, 0, 0, 10, -15, 6], [0, 0, 0, -4, 7, -3], [0, 0, 0, 0.5, -1, 0.5]], float)
@@ -56,7 +58,7 @@ class PathPieces:
     def kinematics(self, s: float, sd: float, sdd: float):
         """Lists (3,) r m, r_dot m/s, r_ddot m/s^2 at s (clipped to [0, 1] like WristPath)."""
         s = min(max(s, 0.0), 1.0)
-        i = min(int(np.searchsorted(self.breaks, s, side="right")) - 1, len(self._lists) - 1)
+        i = min(bisect.bisect_right(self._breaks, s) - 1, len(self._lists) - 1)
         d, r, rd, rdd = s - self._breaks[i], [], [], []
         for c in self._lists[i]:  # Horner for the value and two derivatives, per coordinate
             p = dp = ddp = 0.0
@@ -81,14 +83,14 @@ class BlockReference:
 
     def __init__(self, model: RobotModel, path: WristPath, t_s: np.ndarray, h_s: float):
         self.model, self.path, self.h_s = model, path, float(h_s)
-        self._basis = hermite_matrices(t_s, h_s)
+        self._basis = np.stack(hermite_matrices(t_s, h_s))  # (3, k, 6)
         self._scale = np.array([1.0, h_s, h_s**2, 1.0, h_s, h_s**2])[:, None]
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
         self._path = PathPieces(path)
 
     def arm_point(self, x: np.ndarray) -> np.ndarray:
         """(3, 3): rows q123 rad, qd123 rad/s, qdd123 rad/s^2 for one chain state x (12,)."""
-        if self._cache is not None and np.array_equal(self._cache[0], x):
+        if self._cache is not None and (self._cache[0] == x).all():
             return self._cache[1]
         r, rd, rdd = self._path.kinematics(float(x[0]), float(x[4]), float(x[8]))
         geom, cfg = self.model.geometry, self.model.ik_config
@@ -102,15 +104,15 @@ class BlockReference:
 
     def joints(self, xs: np.ndarray, x_end: np.ndarray):
         """q, qd, qdd (k, 6) at the samples xs (k, 12) of a step that ends in x_end (12,)."""
-        if xs[:, 0].min() < 0.0 or xs[:, 0].max() > 1.0 or not 0.0 <= x_end[0] <= 1.0:
+        s = xs[:, 0]
+        if s.min() < 0.0 or s.max() > 1.0 or not 0.0 <= x_end[0] <= 1.0:
             return joint_trajectory(self.model, self.path, _at_path_ends(xs))
         start = self.arm_point(xs[0])
         end = self.arm_point(x_end)
         coeffs = np.concatenate([start, end]) * self._scale  # (6, 3), the basis order
-        out = np.empty((3, len(xs), 6))  # q, qd, qdd: the arm's three from the basis, the wrist's from xs
-        for k, basis in enumerate(self._basis):
-            out[k, :, :3] = basis @ coeffs
-            out[k, :, 3:] = xs[:, 1 + 4 * k:4 + 4 * k]
+        arm = self._basis @ coeffs  # (3, k, 3): q, qd, qdd of joints 1-3, one product per derivative
+        wrist = xs[:, _WRIST_COLUMNS].reshape(len(xs), 3, 3).transpose(1, 0, 2)  # the chain's own q4..q6
+        out = np.concatenate([arm, wrist], axis=2)
         return out[0], out[1], out[2]
 
 

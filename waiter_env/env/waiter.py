@@ -67,6 +67,7 @@ from ..control import FEEDFORWARD_KINDS, CascadedPDGains, FeedForward, feedforwa
 from ..errors import UnreachableError, WaiterError
 from ..plant.backend import display_available
 from ..plant.simulation import default_start
+from ..robot.model import stick_ratios
 from ..robot.wrist_ik import wrist_position
 from ..scenario import Scenario, load_scenario
 from ..trajectory import propagate
@@ -79,6 +80,7 @@ from .reward import RewardConfig, StepOutcome, TerminationConfig, failure_reason
 ACTION_MODES = ("jerk", "torque")
 TORQUE_OFFSETS = ("none", "gravity")
 STICK_RATIO_CAP = 1e3
+OBS_CHAIN_ORDER = [0, 4, 8, 1, 2, 3, 5, 6, 7, 9, 10, 11]  # the chain state as observed: s, s_dot, s_ddot, wrist
 OBS_HEADROOM = 2.0  # observation bounds: this many times a rate, acceleration or slip limit
 
 
@@ -285,7 +287,7 @@ class WaiterEnv(gym.Env):
             self.backend.set_world(known, world.truth_seed, self.scenario.cups.mass_kg * world.mass_factor,
                                    world.cup_truth())
         self.mu = float(known.cups.mu)
-        self._known_cups = known.cups
+        self._stick_coefficients = known.cups.contact_coefficients(self.mu)  # eq. (18) and tip-over
         self.cups_start_E = np.array(known.cups.positions_m, float)
         models = [self.model] + ([self._ff_base] if self._ff_base not in (None, self.model) else [])
         for m in models:
@@ -345,9 +347,9 @@ class WaiterEnv(gym.Env):
         if self._ended is not None:
             raise ResetNeededError(f"step() needs reset() first: {self._ended}")
         a = np.asarray(action, float).reshape(-1)
-        if a.shape != self.action_space.shape or not np.all(np.isfinite(a)):
+        if a.shape != self.action_space.shape or not np.isfinite(a).all():
             raise EnvError(f"action must be {self.action_space.shape[0]} finite numbers, got {action!r}")
-        a = np.clip(a, -1.0, 1.0)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
         old = self._state
         s_old = self._path_s()
         if self.action_mode == "jerk":
@@ -362,7 +364,7 @@ class WaiterEnv(gym.Env):
         failure = failure or failure_reason(self.config.termination, s_new, st.cup_slip_m, st.cup_fell,
                                             st.q, self.q_min_rad, self.q_max_rad, deviation)
         for k in self._episode_max:
-            self._episode_max[k] = max(self._episode_max[k], float(np.max(ratios[k], initial=0.0)))
+            self._episode_max[k] = max(self._episode_max[k], float(ratios[k].max(initial=0.0)))
         legal = motion_within_limits(self._episode_max["qd"], st.saturated_steps)
         p_dot, p_ddot = self._p_rates()
         success = failure is None and is_success(self.config.termination, s_new, p_dot, p_ddot, st.qd,
@@ -400,9 +402,9 @@ class WaiterEnv(gym.Env):
         except UnreachableError as exc:
             return ratios, f"the path point is out of reach: {exc}"
         self._x = x_new
-        out = np.flatnonzero((q < self.q_min_rad) | (q > self.q_max_rad))
-        if out.size:
-            return ratios, f"the reference for joint {out[0] % 6 + 1} leaves its limits"
+        outside = (q < self.q_min_rad) | (q > self.q_max_rad)
+        if outside.any():
+            return ratios, f"the reference for joint {np.flatnonzero(outside)[0] % 6 + 1} leaves its limits"
         block = self.backend.track(q, qd, self.feedforward.torque(q, qd, qdd))
         self._fill_ratios(ratios, block, q[-1], qd[-1], qdd[-1])
         return ratios, None
@@ -437,7 +439,7 @@ class WaiterEnv(gym.Env):
         ratios["qd"] = np.abs(block.qd).max(axis=0) / self.qd_max_rad_s
         ratios["tau"] = np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm
         f = self.model.cup_specific_forces(q, qd, qdd)
-        ratios["stick"] = np.minimum(self._known_cups.stick_ratios(f, self.mu), STICK_RATIO_CAP)
+        ratios["stick"] = np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups
@@ -456,10 +458,9 @@ class WaiterEnv(gym.Env):
         return x[4:8], x[8:]
 
     def _obs(self, st) -> np.ndarray:
-        x = self._chain()
         offsets = (st.cup_positions_E - self.cups_start_E)[:, :2].ravel() if self.backend.n_cups else []
-        obs = np.concatenate([x[[0, 4, 8]], x[1:4], x[5:8], x[9:12], st.q, st.qd, offsets, [st.t_s]])
-        return np.clip(obs, self.observation_space.low, self.observation_space.high).astype(np.float64)
+        obs = np.concatenate([self._chain()[OBS_CHAIN_ORDER], st.q, st.qd, offsets, [st.t_s]])
+        return np.minimum(np.maximum(obs, self.observation_space.low), self.observation_space.high)
 
     def _info(self, st, ratios: dict, terms: dict, success: bool, failure: str | None) -> dict:
         peak = dict(self._episode_max)

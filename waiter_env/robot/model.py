@@ -237,7 +237,7 @@ class RobotModel:
         R_IE = pin.updateFramePlacement(self.model, self.data, self.cup_frames[0]).rotation
         g_E = R_IE.T @ self.model.gravity.linear
         acceleration, model, data = pin.getFrameClassicalAcceleration, self.model, self.data
-        return np.array([acceleration(model, data, f, pin.LOCAL).linear - g_E for f in self.cup_frames])
+        return np.array([acceleration(model, data, f, pin.LOCAL).linear for f in self.cup_frames]) - g_E
 
 
 
