@@ -6,6 +6,12 @@ open loop from the same start: no control, no IK, no readouts), the median over 
 alternately so that load from other processes hits both alike. The motion matters: PyBullet's
 solver stops early on a still arm, so a held arm would be a cheaper baseline than a moving one. Also given:
 the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py).
+``overhead_floor_jerk``: what no rewrite of the env's Python can go below, against the same bare
+steps. It is the step's work that physics and the control law need, on a third plant from the same
+start, so with the same motion: the wrist IK at the step's end, the 25 feed-forward torques
+(``pin.rnea``), the 25 plant steps under the feedback law (``Plant.step_feedback``), the cup
+forces at the step's end and the cups' read. The reference's interpolation, the ratios, reward,
+observation and info are left out. The gap between the two overheads is the env's own Python.
 Resets (issue 14): resets per second and the growth of the process's resident memory per 1000
 resets (after 50 warm-up resets), for the default env and the randomized one (a new world, truth
 and URDF each reset). Target: 5000 resets grow RSS by < 2 MB, i.e. < 0.4 MB per 1000.
@@ -26,7 +32,7 @@ from tqdm import tqdm
 
 from waiter_env.env.randomization import RandomizeConfig
 from waiter_env.env.waiter import EnvConfig, WaiterEnv
-from waiter_env.plant.simulation import Plant
+from waiter_env.plant.simulation import Plant, PlantConfig
 from waiter_env.scenario import load_scenario
 
 ENV_STEPS = 200
@@ -42,20 +48,29 @@ def forward_and_back(n: int) -> np.ndarray:
     return a
 
 
-def interleaved(env: WaiterEnv, torques: list, bare: Plant,
-                actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def interleaved(env: WaiterEnv, torques: list, bare: Plant, actions: np.ndarray,
+                floor: tuple[Plant, list] | None = None) -> tuple[np.ndarray, ...]:
     """Wall times per env step, and of replaying its plant torques (``torques``, filled by
     ``record_plant_torques``) on ``bare`` through ``Plant.step``, then as raw PyBullet steps, right
-    after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio."""
+    after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio.
+    With ``floor`` (jerk mode: a plant and the list ``record_references`` fills), also the floor's
+    times (module docstring, ``floor_step``)."""
+    floor_plant, references = floor if floor is not None else (None, [])
+    followers = [bare] + ([floor_plant] if floor_plant else [])  # the plants that replay the env's motion
     env.reset(seed=0)
-    bare.reset(q0=env.backend.plant.q)
+    for plant in followers:
+        plant.reset(q0=env.backend.plant.q)
     cid = bare.client._client
-    t_env, t_bare, t_raw = [], [], []
+    t_env, t_bare, t_raw, t_floor = [], [], [], []
     for a in actions:
         torques.clear()
         start = time.perf_counter()
         *_, term, _, _ = env.step(a)
         t_env.append(time.perf_counter() - start)
+        if floor_plant is not None:
+            start = time.perf_counter()
+            floor_step(env, floor_plant, *references.pop())
+            t_floor.append(time.perf_counter() - start)
         start = time.perf_counter()
         for tau in torques:
             bare.step(tau)
@@ -68,8 +83,35 @@ def interleaved(env: WaiterEnv, torques: list, bare: Plant,
         t_raw.append(time.perf_counter() - start)
         if term:
             env.reset()
-            bare.reset(q0=env.backend.plant.q)
-    return np.array(t_env), np.array(t_bare), np.array(t_raw)
+            for plant in followers:
+                plant.reset(q0=env.backend.plant.q)
+    return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array(t_floor)
+
+
+def record_references(env: WaiterEnv) -> list:
+    """Make the jerk-mode env keep each step's end state and joint reference (x_end, q, qd, qdd),
+    for ``floor_step`` to redo (the list fills as it steps)."""
+    reference, kept = env._reference, []
+    joints = reference.joints
+
+    def recording(xs, x_end):
+        q, qd, qdd = joints(xs, x_end)
+        kept.append((x_end.copy(), q, qd, qdd))
+        return q, qd, qdd
+
+    reference.joints = recording
+    return kept
+
+
+def floor_step(env: WaiterEnv, floor: Plant, x_end, q, qd, qdd) -> None:
+    """The floor of one jerk-mode step (module docstring), on the plant ``floor``. The IK runs
+    afresh, and leaves the env's cache as it found it (the same point, the same result)."""
+    env._reference._cache = None
+    env._reference.arm_point(x_end)
+    law = env.backend.pd.block_law(q, qd, env.feedforward.torque(q, qd, qdd))
+    floor.step_feedback(*law)
+    env.model.cup_specific_forces(q[-1], qd[-1], qdd[-1])
+    floor.cup_readouts()
 
 
 def record_plant_torques(env: WaiterEnv) -> list[np.ndarray]:
@@ -132,31 +174,33 @@ def main() -> int:
               (("default", EnvConfig()), ("randomized", EnvConfig(randomize=RandomizeConfig())))}
     jerk = WaiterEnv(scenario, "jerk")
     torque = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset="gravity"))
-    bare = Plant(scenario)
-    runs = {"jerk": (jerk, record_plant_torques(jerk), forward_and_back(ENV_STEPS)),
-            "torque": (torque, record_plant_torques(torque), np.zeros((ENV_STEPS, 6), np.float32))}
+    bare, floor = Plant(scenario), Plant(scenario, PlantConfig(visual_shapes=False))
+    runs = {"jerk": (jerk, record_plant_torques(jerk), forward_and_back(ENV_STEPS), (floor, record_references(jerk))),
+            "torque": (torque, record_plant_torques(torque), np.zeros((ENV_STEPS, 6), np.float32), None)}
     times = {mode: [] for mode in runs}
     try:
         for _ in tqdm(range(REPEATS), desc="env benchmark"):
-            for mode, (env, torques, actions) in runs.items():
-                times[mode].append(interleaved(env, torques, bare, actions))
+            for mode, (env, torques, actions, floor_plant) in runs.items():
+                times[mode].append(interleaved(env, torques, bare, actions, floor_plant))
     finally:
-        jerk.close()
-        torque.close()
-        bare.close()
+        for closing in (jerk, torque, bare, floor):
+            closing.close()
     result = {}
     for mode, chunks in times.items():
-        t_env, t_bare, t_raw = (np.concatenate(a) for a in zip(*chunks))
+        t_env, t_bare, t_raw, t_floor = (np.concatenate(a) for a in zip(*chunks))
         result[f"{mode}_steps_per_s"] = round(1.0 / np.median(t_env), 1)
         result[f"overhead_{mode}"] = round(float(np.median(t_env / t_bare)), 3)
         result[f"overhead_{mode}_vs_raw_pybullet"] = round(float(np.median(t_env / t_raw)), 3)
+        if len(t_floor):
+            result[f"overhead_floor_{mode}"] = round(float(np.median(t_floor / t_bare)), 3)
     result["overhead"] = result["overhead_jerk"]
     result["bare_plant_step_us"] = round(float(np.median(t_bare)) / jerk.n_inner * 1e6, 1)
     result.update(env_steps=ENV_STEPS * REPEATS, plant_steps_per_env_step=jerk.n_inner)
     for name, figures in resets.items():
         result.update({f"{name}_{k}": v for k, v in figures.items()})
     print(f"jerk mode {result['jerk_steps_per_s']} steps/s, torque mode {result['torque_steps_per_s']} "
-          f"steps/s; overhead {result['overhead']} x bare Plant.step (median over interleaved chunks)")
+          f"steps/s; overhead {result['overhead']} x bare Plant.step (median over interleaved chunks), "
+          f"its floor {result['overhead_floor_jerk']} x")
     for name, figures in resets.items():
         print(f"{name} env: {figures['resets_per_s']} resets/s, RSS +{figures['rss_growth_mb_per_1000_resets']} MB "
               f"per 1000 resets")
