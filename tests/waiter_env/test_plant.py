@@ -96,9 +96,9 @@ def test_same_seed_same_torques_bit_identical(scenario, model, rng):
 
 
 def test_a_reset_after_cups_fell_to_the_floor_moves_as_a_new_plant(scenario, model, rng):
-    """A reset reloads the robot into the same world: after a run that threw every cup onto the
-    floor (new contacts, new broadphase pairs), the arm and the cups move bit-identically to a new
-    plant's, and the world holds the floor and one robot."""
+    """After a run that threw every cup onto the floor (new contacts, new broadphase pairs), a
+    reset plant moves the arm and the cups bit-identically to a new plant, and its world holds
+    the floor and one robot."""
     g = model.gravity_torque(default_start(scenario))
     taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
     with Plant(scenario) as fresh:
@@ -113,6 +113,25 @@ def test_a_reset_after_cups_fell_to_the_floor_moves_as_a_new_plant(scenario, mod
         again = run_torques(plant, 3, taus)
         assert plant.client.getNumBodies() == 2
     assert np.abs(expected[:6] - default_start(scenario)).max() > 1e-3 and np.array_equal(expected, again)
+
+
+def test_a_reset_to_another_start_after_a_run_moves_as_a_new_plant(scenario, model, rng):
+    """A reset restores the world as it was loaded and sets the joints: after a run that ends with
+    the cups resting on the tray (live contacts), a reset to another start moves bit-identically
+    to a new plant built there."""
+    q_other = default_start(scenario) + np.array([0.05, -0.03, 0.02, 0.01, 0.0, -0.01])
+    g = model.gravity_torque(q_other)
+    taus = [g + 60.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1000)]
+    with Plant(scenario, q0=q_other) as fresh:
+        expected = run_torques(fresh, 3, taus)
+    with Plant(scenario) as plant:
+        for tau in taus[:500]:
+            plant.step(tau)
+        cup_contacts = plant.client.getContactPoints(plant.robot_id, plant.robot_id)
+        assert cup_contacts and not plant.cup_fell().any()
+        plant.reset(q0=q_other)
+        again = run_torques(plant, 3, taus)
+    assert np.abs(expected[:6] - q_other).max() > 1e-3 and np.array_equal(expected, again)
 
 
 def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render(scenario, model, rng):

@@ -43,6 +43,9 @@ from . import cups
 
 FLOOR_Z_M = -0.6  # the pedestal in the URDF is 0.6 m high
 CUP_FOOT_RADIUS_M = 0.003
+# PyBullet frees a removed body's collision shapes only with resetSimulation (bullet3 issue 1807),
+# about 22 kB a reload of the robot with its cups: so many reloads, then a new world (Plant.reset)
+RELOADS_PER_WORLD = 15
 # collision groups: robot links touch neither each other nor the tray, the cups touch everything
 FLOOR, ARM, TRAY, CUP = 1, 2, 4, 8
 COLLIDES_WITH = {ARM: FLOOR | CUP, TRAY: FLOOR | CUP, CUP: FLOOR | ARM | TRAY | CUP}
@@ -174,6 +177,8 @@ class Plant:
         self._rng = np.random.default_rng(0)
         self.client = connect(pb.GUI if config.gui else pb.DIRECT)
         self.robot_id: int | None = None  # no robot in the world yet: the first reset builds it
+        self._reloads = 0
+        self._loaded: tuple[str, int] | None = None  # (URDF text, saveState id) of the world as loaded
         self._cid = self.client._client
         self.q0 = np.array(default_start(scenario) if q0 is None else q0, float)
         self.reset()
@@ -196,15 +201,21 @@ class Plant:
                                              rotation=self.cup_rotation)
 
     def _build(self) -> None:
-        """Load the robot into the world: an empty one with the floor on the first call, and after
-        that the same world with the last robot removed (``reset``)."""
+        """Load the robot into the world: the same world with the last robot removed (``reset``),
+        or every RELOADS_PER_WORLD loads a new one with the floor. Saves the loaded world's state
+        (``_loaded``), which ``reset`` restores while the robot's URDF stays the same."""
         c = self.client
-        if self.robot_id is None:
+        if self._loaded is not None:
+            c.removeState(self._loaded[1])
+            self._loaded = None
+        if self.robot_id is None or self._reloads >= RELOADS_PER_WORLD:
             c.resetSimulation()
             floor = c.createCollisionShape(pb.GEOM_PLANE)
             self.floor_id = c.createMultiBody(0, floor, -1, [0.0, 0.0, FLOOR_Z_M])
+            self._reloads = 0
         else:
             c.removeBody(self.robot_id)
+            self._reloads += 1
         c.setGravity(0.0, 0.0, -self.scenario.plant.gravity_m_s2)
         c.setTimeStep(self.dt_s)
         c.setPhysicsEngineParameter(numSolverIterations=self.config.solver_iterations,
@@ -223,6 +234,7 @@ class Plant:
                                     targetVelocities=[0.0] * 6, forces=list(self.friction.coulomb_nm))
         self._free_cup_joints()
         self._set_joints(self.q0, np.zeros(6))
+        self._loaded = (self._load_text, c.saveState())
 
     def _load_robot(self) -> int:
         """The true robot (``Scenario.plant_urdf_text``: the URDF with [truth] applied), with the
@@ -300,20 +312,25 @@ class Plant:
 
     # --- state --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, q0=None) -> None:
-        """Back at rest at q0 (default: the last q0), with the cups on the tray.
+        """Back at rest at q0 (default: the last q0), with the cups on the tray; ``seed`` seeds the
+        measurement noise (the physics itself is deterministic).
 
-        The robot (its links and cups) is removed from the world and loaded again; the floor, the
-        world's only other body, is static and stays. That is bit-exact whatever ran before: the
-        body takes its contact manifolds and broadphase pairs with it, and PyBullet sorts the
-        pairs that remain (``deterministicOverlappingPairs``), so a reset plant moves as a new one
-        does (tests/waiter_env/test_plant.py). It costs half of ``resetSimulation`` and a new floor.
-        ``restoreState`` is not bit-exact: it keeps the pairs that a run created (a cup that
-        touched the floor, say), and the solver then visits contacts in another order. ``seed``
-        seeds the measurement noise; the physics itself is deterministic.
+        Bit-exact whatever ran before: a reset plant moves as a new one does
+        (tests/waiter_env/test_plant.py). While the world is the one loaded last (``set_world``
+        not called with another), the state saved right after loading it, before any step, is
+        restored (``restoreState``, a fraction of a millisecond) and the joints are set to q0.
+        Otherwise the robot is removed from the world and the new one loaded: the body takes its
+        contact manifolds and broadphase pairs with it, and PyBullet sorts the pairs that remain
+        (``deterministicOverlappingPairs``). The floor, static, stays. Every RELOADS_PER_WORLD such
+        reloads a new world is built, since PyBullet frees removed robots' shapes only with it.
         """
         if q0 is not None:
             self.q0 = np.array(q0, float)
-        self._build()
+        if self._loaded is not None and self._loaded[0] == self._load_text:
+            self.client.restoreState(self._loaded[1])
+            self._set_joints(self.q0, np.zeros(6))
+        else:
+            self._build()
         self._rng = np.random.default_rng(seed)
         self.t_s = 0.0
         self.steps = 0
@@ -365,9 +382,9 @@ class Plant:
                 tau.append(t)
                 net.append(t - c * v)
             set_motors(robot, joints, torque_mode, forces=net, physicsClientId=cid)
-            step(physicsClientId=cid)
+            step(cid)  # positional: keyword parsing costs a tenth of the read
             self.t_s += self.dt_s
-            states = read(robot, joints, physicsClientId=cid)
+            states = read(robot, joints, cid)
             q, qd = [s[0] for s in states], [s[1] for s in states]
             out_q.append(q)
             out_qd.append(qd)
@@ -467,7 +484,7 @@ class Plant:
         fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
         if self.cup_rotation:
             fell |= self.cup_tilt_rad() > np.pi / 4  # tipped over
-        return pos, np.sqrt((offset[:, :2] ** 2).sum(axis=1)), fell  # the in-plane norm
+        return pos, np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2), fell  # the in-plane norm
 
     def render(self, width: int = 480, height: int = 360, camera: Camera | None = None, *,
                target=None, distance: float | None = None, depth: bool = False):
