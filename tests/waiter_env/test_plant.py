@@ -134,6 +134,23 @@ def test_a_reset_to_another_start_after_a_run_moves_as_a_new_plant(scenario, mod
     assert np.abs(expected[:6] - q_other).max() > 1e-3 and np.array_equal(expected, again)
 
 
+def test_a_world_that_changes_only_mu_is_simulated_with_its_mu(scenario, model, rng):
+    """``set_world`` with another mu alone (the URDF unchanged) takes effect at the next reset: the
+    cups' friction is the new mu, and the plant moves as a new plant of that world."""
+    slippery = scenario.replace(truth__mu=0.2)
+    g = model.gravity_torque(default_start(scenario))
+    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    with Plant(slippery) as fresh:
+        expected = run_torques(fresh, 3, taus)
+    with Plant(scenario) as plant:
+        run_torques(plant, 3, taus)
+        plant.set_world(slippery)
+        again = run_torques(plant, 3, taus)
+        mu = {plant.client.getDynamicsInfo(plant.robot_id, link)[1] for link in plant.cups.links}
+    assert mu == {slippery.true_cups().mu} and slippery.true_cups().mu < scenario.true_cups().mu
+    assert np.array_equal(expected, again)
+
+
 def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render(scenario, model, rng):
     """Visual shapes only draw: a plant built without them (the env with no render_mode) resets
     faster and moves the arm and the cups exactly as one with them."""

@@ -178,7 +178,7 @@ class Plant:
         self.client = connect(pb.GUI if config.gui else pb.DIRECT)
         self.robot_id: int | None = None  # no robot in the world yet: the first reset builds it
         self._reloads = 0
-        self._loaded: tuple[str, int] | None = None  # (URDF text, saveState id) of the world as loaded
+        self._loaded: tuple[tuple, int] | None = None  # (_world_key(), saveState id) of the world as loaded
         self._cid = self.client._client
         self.q0 = np.array(default_start(scenario) if q0 is None else q0, float)
         self.reset()
@@ -203,7 +203,7 @@ class Plant:
     def _build(self) -> None:
         """Load the robot into the world: the same world with the last robot removed (``reset``),
         or every RELOADS_PER_WORLD loads a new one with the floor. Saves the loaded world's state
-        (``_loaded``), which ``reset`` restores while the robot's URDF stays the same."""
+        (``_loaded``), which ``reset`` restores while the world stays the same (``_world_key``)."""
         c = self.client
         if self._loaded is not None:
             c.removeState(self._loaded[1])
@@ -234,7 +234,13 @@ class Plant:
                                     targetVelocities=[0.0] * 6, forces=list(self.friction.coulomb_nm))
         self._free_cup_joints()
         self._set_joints(self.q0, np.zeros(6))
-        self._loaded = (self._load_text, c.saveState())
+        self._loaded = (self._world_key(), c.saveState())
+
+    def _world_key(self) -> tuple:
+        """All that ``_build`` takes from the world: the URDF (truth and cups), then the cups' mu,
+        the joints' Coulomb friction and gravity, which are set after loading."""
+        return (self._load_text, self.true_cups.mu, tuple(self.friction.coulomb_nm.tolist()),
+                self.scenario.plant.gravity_m_s2)
 
     def _load_robot(self) -> int:
         """The true robot (``Scenario.plant_urdf_text``: the URDF with [truth] applied), with the
@@ -326,7 +332,7 @@ class Plant:
         """
         if q0 is not None:
             self.q0 = np.array(q0, float)
-        if self._loaded is not None and self._loaded[0] == self._load_text:
+        if self._loaded is not None and self._loaded[0] == self._world_key():
             self.client.restoreState(self._loaded[1])
             self._set_joints(self.q0, np.zeros(6))
         else:
