@@ -95,6 +95,22 @@ def test_same_seed_same_torques_bit_identical(scenario, model, rng):
     assert np.array_equal(first, second)
 
 
+@pytest.mark.parametrize("rotation", [False, True], ids=["fixed-cups", "rotating-cups"])
+def test_a_reset_after_a_run_moves_as_a_new_plant(scenario, model, rng, rotation):
+    """After a loud run (the cups slide, and tilt and spin where they may rotate), a reset plant
+    moves the arm and the cups bit-identically to a new plant."""
+    g = model.gravity_torque(default_start(scenario))
+    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1200)]
+    config = PlantConfig(cup_rotation=rotation)
+    with Plant(scenario, config) as fresh:
+        expected = run_torques(fresh, 3, taus)
+    with Plant(scenario, config) as plant:
+        run_torques(plant, 1, taus[::-1])
+        assert np.abs(plant.cup_positions_E() - plant.cups.start_E).max() > 1e-4
+        again = run_torques(plant, 3, taus)
+    assert np.array_equal(expected, again)
+
+
 def test_a_reset_after_cups_fell_to_the_floor_moves_as_a_new_plant(scenario, model, rng):
     """After a run that threw every cup onto the floor (new contacts, new broadphase pairs), a
     reset plant moves the arm and the cups bit-identically to a new plant, and its world holds

@@ -234,7 +234,8 @@ class Plant:
                                     targetVelocities=[0.0] * 6, forces=list(self.friction.coulomb_nm))
         self._free_cup_joints()
         self._set_joints(self.q0, np.zeros(6))
-        self._loaded = (self._world_key(), c.saveState())
+        if not self.cup_rotation:  # restoreState misses some state of the cups' spherical joints
+            self._loaded = (self._world_key(), c.saveState())
 
     def _world_key(self) -> tuple:
         """All that ``_build`` takes from the world: the URDF (truth and cups), then the cups' mu,
@@ -325,10 +326,12 @@ class Plant:
         (tests/waiter_env/test_plant.py). While the world is the one loaded last (``set_world``
         not called with another), the state saved right after loading it, before any step, is
         restored (``restoreState``, a fraction of a millisecond) and the joints are set to q0.
-        Otherwise the robot is removed from the world and the new one loaded: the body takes its
-        contact manifolds and broadphase pairs with it, and PyBullet sorts the pairs that remain
-        (``deterministicOverlappingPairs``). The floor, static, stays. Every RELOADS_PER_WORLD such
-        reloads a new world is built, since PyBullet frees removed robots' shapes only with it.
+        Not with rotating cups: after a run, a restored plant's spherical joints move the cups
+        otherwise than a new plant's. Else, and for a new world, the robot is removed from the
+        world and loaded again: the body takes its contact manifolds and broadphase pairs with it,
+        and PyBullet sorts the pairs that remain (``deterministicOverlappingPairs``). The floor,
+        static, stays. Every RELOADS_PER_WORLD such reloads a new world is built, since PyBullet
+        frees removed robots' shapes only with it.
         """
         if q0 is not None:
             self.q0 = np.array(q0, float)
