@@ -74,6 +74,11 @@ def test_cups_stay_put_on_a_level_tray_held_still(scenario, model):
         assert plant.cup_slip_m().max() < 1e-4
 
 
+def loud_torques(g, rng, n: int, amp_nm: float = 150.0) -> list[np.ndarray]:
+    """n torques (6,) around g with seeded noise of amp_nm on joints 1-3 (less on the wrist)."""
+    return [g + amp_nm * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(n)]
+
+
 def run_torques(plant, seed, taus):
     plant.reset(seed=seed)
     for tau in taus:
@@ -87,7 +92,7 @@ def test_same_seed_same_torques_bit_identical(scenario, model, rng):
     with Plant(scenario, config) as plant:
         q0 = plant.q
         g = model.gravity_torque(q0)
-        taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(2500)]
+        taus = loud_torques(g, rng, 2500)
         first = run_torques(plant, 7, taus)
         second = run_torques(plant, 7, taus)
         moved = np.abs(plant.q - q0).max()
@@ -100,7 +105,7 @@ def test_a_reset_after_a_run_moves_as_a_new_plant(scenario, model, rng, rotation
     """After a loud run (the cups slide, and tilt and spin where they may rotate), a reset plant
     moves the arm and the cups bit-identically to a new plant."""
     g = model.gravity_torque(default_start(scenario))
-    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1200)]
+    taus = loud_torques(g, rng, 1200)
     config = PlantConfig(cup_rotation=rotation)
     with Plant(scenario, config) as fresh:
         expected = run_torques(fresh, 3, taus)
@@ -116,7 +121,7 @@ def test_a_reset_after_cups_fell_to_the_floor_moves_as_a_new_plant(scenario, mod
     reset plant moves the arm and the cups bit-identically to a new plant, and its world holds
     the floor and one robot."""
     g = model.gravity_torque(default_start(scenario))
-    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    taus = loud_torques(g, rng, 1500)
     with Plant(scenario) as fresh:
         expected = run_torques(fresh, 3, taus)
     with Plant(scenario) as plant:
@@ -137,7 +142,7 @@ def test_a_reset_to_another_start_after_a_run_moves_as_a_new_plant(scenario, mod
     to a new plant built there."""
     q_other = default_start(scenario) + np.array([0.05, -0.03, 0.02, 0.01, 0.0, -0.01])
     g = model.gravity_torque(q_other)
-    taus = [g + 60.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1000)]
+    taus = loud_torques(g, rng, 1000, 60.0)
     with Plant(scenario, q0=q_other) as fresh:
         expected = run_torques(fresh, 3, taus)
     with Plant(scenario) as plant:
@@ -155,7 +160,7 @@ def test_a_world_that_changes_only_mu_is_simulated_with_its_mu(scenario, model, 
     cups' friction is the new mu, and the plant moves as a new plant of that world."""
     slippery = scenario.replace(truth__mu=0.2)
     g = model.gravity_torque(default_start(scenario))
-    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    taus = loud_torques(g, rng, 1500)
     with Plant(slippery) as fresh:
         expected = run_torques(fresh, 3, taus)
     with Plant(scenario) as plant:
@@ -171,7 +176,7 @@ def test_a_plant_without_visual_shapes_moves_bit_identically_and_will_not_render
     """Visual shapes only draw: a plant built without them (the env with no render_mode) resets
     faster and moves the arm and the cups exactly as one with them."""
     g = model.gravity_torque(default_start(scenario))
-    taus = [g + 150.0 * rng.standard_normal(6) * np.array([1, 1, 1, 0.3, 0.3, 0.1]) for _ in range(1500)]
+    taus = loud_torques(g, rng, 1500)
     runs = []
     for visual in (True, False):
         with Plant(scenario, PlantConfig(visual_shapes=visual)) as plant:
