@@ -5,7 +5,9 @@ simulated time and the same motion (the env's 25 plant steps of 400 us, their to
 open loop from the same start: no control, no IK, no readouts), the median over chunks measured
 alternately so that load from other processes hits both alike. The motion matters: PyBullet's
 solver stops early on a still arm, so a held arm would be a cheaper baseline than a moving one. Also given:
-the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py).
+the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py)
+on a plant of their own, with the same net torques. Each replaying plant is checked to move as
+the env's does, bit for bit (``*_steps_replayed_otherwise``, 0; else the run fails).
 ``overhead_floor_jerk``: what no rewrite of the env's Python can go below, against the same bare
 steps. It is the step's work that physics and the control law need, on a third plant from the same
 start, so with the same motion: the wrist IK at the step's end, the 25 feed-forward torques
@@ -48,25 +50,30 @@ def forward_and_back(n: int) -> np.ndarray:
     return a
 
 
-def interleaved(env: WaiterEnv, torques: list, bare: Plant, actions: np.ndarray,
+def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: np.ndarray,
                 floor: tuple[Plant, list] | None = None) -> tuple[np.ndarray, ...]:
-    """Wall times per env step, and of replaying its plant torques (``torques``, filled by
-    ``record_plant_torques``) on ``bare`` through ``Plant.step``, then as raw PyBullet steps, right
-    after it: interleaving chunk by chunk keeps other load on the machine from biasing the ratio.
-    With ``floor`` (jerk mode: a plant and the list ``record_references`` fills), also the floor's
-    times (module docstring, ``floor_step``)."""
+    """Wall times per env step, and of replaying its plant steps (``blocks``, filled by
+    ``record_plant_blocks``) on ``bare`` through ``Plant.step``, then on ``raw`` as raw PyBullet
+    calls (the same net torques, viscous friction included), right after it: interleaving chunk by
+    chunk keeps other load on the machine from biasing the ratio. With ``floor`` (jerk mode: a
+    plant and the list ``record_references`` fills), also the floor's times (module docstring,
+    ``floor_step``). Every plant replays the env's motion bit for bit; the last array counts the
+    steps after which one did not (0 unless the premise broke)."""
     floor_plant, references = floor if floor is not None else (None, [])
-    followers = [bare] + ([floor_plant] if floor_plant else [])  # the plants that replay the env's motion
+    followers = [bare, raw] + ([floor_plant] if floor_plant else [])  # they replay the env's motion
     env.reset(seed=0)
     for plant in followers:
         plant.reset(q0=env.backend.plant.q)
-    cid = bare.client._client
-    t_env, t_bare, t_raw, t_floor = [], [], [], []
+    cid, viscous = raw.client._client, raw.friction.viscous_nm_s_rad
+    t_env, t_bare, t_raw, t_floor, parted = [], [], [], [], 0
     for a in actions:
-        torques.clear()
+        blocks.clear()
         start = time.perf_counter()
         *_, term, _, _ = env.step(a)
         t_env.append(time.perf_counter() - start)
+        torques = [tau for block_tau, _ in blocks for tau in block_tau]
+        nets = [(tau - viscous * qd).tolist() for block_tau, qd_before in blocks
+                for tau, qd in zip(block_tau, qd_before)]
         if floor_plant is not None:
             start = time.perf_counter()
             floor_step(env, floor_plant, *references.pop())
@@ -76,16 +83,18 @@ def interleaved(env: WaiterEnv, torques: list, bare: Plant, actions: np.ndarray,
             bare.step(tau)
         t_bare.append(time.perf_counter() - start)
         start = time.perf_counter()
-        for tau in torques:
-            pb.setJointMotorControlArray(bare.robot_id, bare.joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
+        for net in nets:
+            pb.setJointMotorControlArray(raw.robot_id, raw.joints, pb.TORQUE_CONTROL, forces=net,
                                          physicsClientId=cid)
             pb.stepSimulation(physicsClientId=cid)
         t_raw.append(time.perf_counter() - start)
+        raw._read_joints()
+        parted += any(not np.array_equal(plant._q, env.backend.plant._q) for plant in followers)
         if term:
             env.reset()
             for plant in followers:
                 plant.reset(q0=env.backend.plant.q)
-    return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array(t_floor)
+    return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array(t_floor), np.array([parted])
 
 
 def record_references(env: WaiterEnv) -> list:
@@ -114,22 +123,23 @@ def floor_step(env: WaiterEnv, floor: Plant, x_end, q, qd, qdd) -> None:
     floor.cup_readouts()
 
 
-def record_plant_torques(env: WaiterEnv) -> list[np.ndarray]:
-    """Make the env's backend keep each plant step's applied torque (the list fills as it steps).
-    Read from the blocks it returns: the jerk mode steps the plant through ``Plant.step_feedback``,
-    not ``Plant.step``; replaying the saturated torque through ``Plant.step`` saturates it again
-    to the same value."""
-    backend, torques = env.backend, []
+def record_plant_blocks(env: WaiterEnv) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Make the env's backend keep, per block, each plant step's applied torque and the joint
+    velocities before it, (k, 6) each (the list fills as it steps). Read from the blocks it returns:
+    the jerk mode steps the plant through ``Plant.step_feedback``, not ``Plant.step``; replaying
+    the saturated torque through ``Plant.step`` saturates it again to the same value."""
+    backend, blocks = env.backend, []
 
     def recording(method):
         def run(*args):
+            qd_start = backend.plant._qd  # replaced, never written in place, by every plant step
             block = method(*args)
-            torques.extend(np.array(block.tau_nm, float))
+            blocks.append((block.tau_nm, np.vstack([qd_start, block.qd[:-1]])))
             return block
         return run
 
     backend.track, backend.apply_torque = recording(backend.track), recording(backend.apply_torque)
-    return torques
+    return blocks
 
 
 def rss_mb() -> float:
@@ -155,7 +165,9 @@ def reset_figures(scenario, config: EnvConfig, n: int = RESETS) -> dict:
 
 def missed_targets(result: dict) -> list[str]:
     """The targets this run missed, each as a line with its figure."""
-    misses = []
+    misses = [f"{mode} mode: a replaying plant left the env's motion after {result[key]} steps (the "
+              f"baseline is not the same motion)" for mode in ("jerk", "torque")
+              if result[(key := f"{mode}_steps_replayed_otherwise")]]
     if result["overhead_jerk"] > 1.10:
         misses.append(f"overhead_jerk {result['overhead_jerk']} > 1.10")
     reset_ms = 1e3 / result["default_resets_per_s"]
@@ -174,20 +186,21 @@ def main() -> int:
               (("default", EnvConfig()), ("randomized", EnvConfig(randomize=RandomizeConfig())))}
     jerk = WaiterEnv(scenario, "jerk")
     torque = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset="gravity"))
-    bare, floor = Plant(scenario), Plant(scenario, PlantConfig(visual_shapes=False))
-    runs = {"jerk": (jerk, record_plant_torques(jerk), forward_and_back(ENV_STEPS), (floor, record_references(jerk))),
-            "torque": (torque, record_plant_torques(torque), np.zeros((ENV_STEPS, 6), np.float32), None)}
+    bare, raw, floor = Plant(scenario), Plant(scenario), Plant(scenario, PlantConfig(visual_shapes=False))
+    runs = {"jerk": (jerk, record_plant_blocks(jerk), forward_and_back(ENV_STEPS), (floor, record_references(jerk))),
+            "torque": (torque, record_plant_blocks(torque), np.zeros((ENV_STEPS, 6), np.float32), None)}
     times = {mode: [] for mode in runs}
     try:
         for _ in tqdm(range(REPEATS), desc="env benchmark"):
-            for mode, (env, torques, actions, floor_plant) in runs.items():
-                times[mode].append(interleaved(env, torques, bare, actions, floor_plant))
+            for mode, (env, blocks, actions, floor_plant) in runs.items():
+                times[mode].append(interleaved(env, blocks, bare, raw, actions, floor_plant))
     finally:
-        for closing in (jerk, torque, bare, floor):
+        for closing in (jerk, torque, bare, raw, floor):
             closing.close()
     result = {}
     for mode, chunks in times.items():
-        t_env, t_bare, t_raw, t_floor = (np.concatenate(a) for a in zip(*chunks))
+        t_env, t_bare, t_raw, t_floor, parted = (np.concatenate(a) for a in zip(*chunks))
+        result[f"{mode}_steps_replayed_otherwise"] = int(parted.sum())
         result[f"{mode}_steps_per_s"] = round(1.0 / np.median(t_env), 1)
         result[f"overhead_{mode}"] = round(float(np.median(t_env / t_bare)), 3)
         result[f"overhead_{mode}_vs_raw_pybullet"] = round(float(np.median(t_env / t_raw)), 3)
