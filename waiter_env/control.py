@@ -169,10 +169,9 @@ class FeedForward:
 
     def torque(self, q, qd, qdd) -> np.ndarray:
         """(k, 6) N m for desired (k, 6) q rad, qd rad/s, qdd rad/s^2."""
-        q, qd, qdd = (np.atleast_2d(np.asarray(a, float)) for a in (q, qd, qdd))
         if self.model is None:
-            return np.zeros_like(q)
-        return self.model.inverse_dynamics(q, qd, qdd)
+            return np.zeros(np.shape(np.atleast_2d(q)))
+        return np.atleast_2d(self.model.inverse_dynamics(q, qd, qdd))
 
 
 def feedforward_model(nominal: RobotModel, kind: str, identified_path=None, cups=None) -> RobotModel | None:

@@ -22,7 +22,6 @@ from ..robot.wrist_ik import elbow_cosine, ik_acceleration, ik_position, ik_velo
 from ..trajectory import joint_trajectory, path_out_of_reach
 
 MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, acos=math.acos, sqrt=math.sqrt)
-_WRIST_COLUMNS = [1, 2, 3, 5, 6, 7, 9, 10, 11]  # q4..q6, their rates and accelerations in the chain state x
 # quintic Hermite basis in tau = t/h, coefficients of tau^0..tau^5 for (p0, h v0, h^2 a0, p1, h v1, h^2 a1)
 _BASIS = np.array([[1, 0, 0, -10, 15, -6], [0, 1, 0, -6, 8, -3], [0, 0, 0.5, -1.5, 1.5, -0.5],
                    [0, 0, 0, 10, -15, 6], [0, 0, 0, -4, 7, -3], [0, 0, 0, 0.5, -1, 0.5]], float)
@@ -111,7 +110,8 @@ class BlockReference:
         end = self.arm_point(x_end)
         coeffs = np.concatenate([start, end]) * self._scale  # (6, 3), the basis order
         arm = self._basis @ coeffs  # (3, k, 3): q, qd, qdd of joints 1-3, one product per derivative
-        wrist = xs[:, _WRIST_COLUMNS].reshape(len(xs), 3, 3).transpose(1, 0, 2)  # the chain's own q4..q6
+        # the chain's own q4..q6: x is (s, q4..q6) and then their rates and accelerations
+        wrist = xs.reshape(len(xs), 3, 4)[:, :, 1:].transpose(1, 0, 2)
         out = np.concatenate([arm, wrist], axis=2)
         return out[0], out[1], out[2]
 

@@ -116,16 +116,16 @@ class StepOutcome:
 def failure_reason(cfg: TerminationConfig, s: float, slip_m, fell, q, q_min, q_max,
                    path_deviation_m: float = 0.0) -> str | None:
     """The first failure that applies, as a short text, or None."""
-    slip_m, fell = np.asarray(slip_m), np.asarray(fell)
-    if fell.any():
-        return f"cup {int(np.flatnonzero(fell)[0]) + 1} fell off the tray"
-    if slip_m.size and slip_m.max() > cfg.failure_slip_m:
-        i = int(np.argmax(slip_m))
+    fell = np.asarray(fell).tolist()  # a handful of values: Python's own loops cost less than numpy's calls
+    if True in fell:
+        return f"cup {fell.index(True) + 1} fell off the tray"
+    slip_m = np.asarray(slip_m).tolist()
+    if slip_m and max(slip_m) > cfg.failure_slip_m:
+        i = slip_m.index(max(slip_m))
         return f"cup {i + 1} slipped {slip_m[i] * 1e3:.1f} mm"
-    out = np.flatnonzero((q < q_min) | (q > q_max))
-    if out.size:
-        j = int(out[0])
-        return f"joint {j + 1} at {q[j]:.3f} rad left its limits [{q_min[j]:.3f}, {q_max[j]:.3f}]"
+    for j, (x, lo, hi) in enumerate(zip(*(np.asarray(v, float).tolist() for v in (q, q_min, q_max)))):
+        if x < lo or x > hi:
+            return f"joint {j + 1} at {x:.3f} rad left its limits [{lo:.3f}, {hi:.3f}]"
     if not -cfg.path_margin <= s <= 1.0 + cfg.path_margin:
         return f"s = {s:.4f} left the path"
     if path_deviation_m > cfg.max_path_deviation_m:
@@ -145,13 +145,19 @@ def is_success(cfg: TerminationConfig, s: float, p_dot, p_ddot, qd, slip_m, lega
 def reward(cfg: RewardConfig, out: StepOutcome, control_dt_s: float, success: bool,
            failure: bool) -> tuple[float, dict]:
     """The step's reward and its terms (dict of floats, they sum to the reward)."""
-    d_slip = np.maximum(0.0, np.asarray(out.slip_new_m) - np.asarray(out.slip_old_m)).sum()
-    excess = (np.maximum(0.0, out.qd_ratio - 1.0).sum() + np.maximum(0.0, out.stick_ratio - 1.0).sum()
+    slip_new, slip_old = np.asarray(out.slip_new_m, float).tolist(), np.asarray(out.slip_old_m, float).tolist()
+    d_slip = sum(_positive_part(new - old) for new, old in zip(slip_new, slip_old))
+    excess = (sum(_positive_part(r - 1.0) for r in np.asarray(out.qd_ratio, float).tolist())
+              + sum(_positive_part(r - 1.0) for r in np.asarray(out.stick_ratio, float).tolist())
               + out.saturated_fraction)
-    terms = {"progress": cfg.progress * (out.s_new - out.s_old),
-             "time": -cfg.time_cost_per_s * control_dt_s,
-             "slip": -cfg.slip_per_mm * d_slip / 1e-3,
-             "limits": -cfg.limit * float(excess),
-             "terminal": cfg.success_bonus * success - cfg.failure_penalty * failure}
-    terms = {k: float(v) for k, v in terms.items()}
+    terms = {"progress": float(cfg.progress * (out.s_new - out.s_old)),
+             "time": float(-cfg.time_cost_per_s * control_dt_s),
+             "slip": float(-cfg.slip_per_mm * d_slip / 1e-3),
+             "limits": float(-cfg.limit * excess),
+             "terminal": float(cfg.success_bonus * success - cfg.failure_penalty * failure)}
     return float(sum(terms.values())), terms
+
+
+def _positive_part(x: float) -> float:
+    """max(0, x) on a Python float, as np.maximum(0.0, x) gives it (NaN stays NaN)."""
+    return 0.0 if x <= 0.0 else x

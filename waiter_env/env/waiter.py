@@ -363,8 +363,10 @@ class WaiterEnv(gym.Env):
         deviation = ratios.pop("_deviation_m", 0.0)
         failure = failure or failure_reason(self.config.termination, s_new, st.cup_slip_m, st.cup_fell,
                                             st.q, self.q_min_rad, self.q_max_rad, deviation)
-        for k in self._episode_max:
-            self._episode_max[k] = max(self._episode_max[k], float(ratios[k].max(initial=0.0)))
+        for k, peak in self._episode_max.items():
+            ratio = ratios[k]
+            if ratio.size:
+                self._episode_max[k] = max(peak, float(ratio.max()))
         legal = motion_within_limits(self._episode_max["qd"], st.saturated_steps)
         p_dot, p_ddot = self._p_rates()
         success = failure is None and is_success(self.config.termination, s_new, p_dot, p_ddot, st.qd,
@@ -389,25 +391,23 @@ class WaiterEnv(gym.Env):
         xs, x_new = xs[:-1], xs[-1]
         if x_new[0] < 0.0:  # the path's start is a wall: no way back (env.reward, trying must pay)
             x_new[0], x_new[4], x_new[8] = 0.0, max(x_new[4], 0.0), max(x_new[8], 0.0)
-        ratios = self._empty_ratios()
-        ratios["jerk"] = np.abs(a)
-        ratios["acc"] = np.abs(x_new[8:]) / self.acc_max
+        chain = {"acc": np.abs(x_new[8:]) / self.acc_max, "jerk": np.abs(a)}
         margin = self.config.termination.path_margin
         s_end = x_new[0]
         if s_end > 1.0 + margin:
             self._x = x_new  # the path ends there: nothing to track
-            return ratios, f"s = {s_end:.4f} left the path"
+            return {**self._empty_ratios(), **chain}, f"s = {s_end:.4f} left the path"
         try:
             q, qd, qdd = self._reference.joints(xs, x_new)
         except UnreachableError as exc:
-            return ratios, f"the path point is out of reach: {exc}"
+            return {**self._empty_ratios(), **chain}, f"the path point is out of reach: {exc}"
         self._x = x_new
         outside = (q < self.q_min_rad) | (q > self.q_max_rad)
         if outside.any():
-            return ratios, f"the reference for joint {np.flatnonzero(outside)[0] % 6 + 1} leaves its limits"
+            return ({**self._empty_ratios(), **chain},
+                    f"the reference for joint {np.flatnonzero(outside)[0] % 6 + 1} leaves its limits")
         block = self.backend.track(q, qd, self.feedforward.torque(q, qd, qdd))
-        self._fill_ratios(ratios, block, q[-1], qd[-1], qdd[-1])
-        return ratios, None
+        return {**self._block_ratios(block, q[-1], qd[-1], qdd[-1]), **chain}, None
 
     def _step_torque(self, a: np.ndarray):
         tau = a * self.tau_max_nm
@@ -415,8 +415,7 @@ class WaiterEnv(gym.Env):
             tau = tau + self.model.gravity_torque(self._state.q)
         block = self.backend.apply_torque(tau, self.n_inner)
         qdd = (block.qd[-1] - (block.qd[-2] if len(block.qd) > 1 else self._state.qd)) / self.dt_s
-        ratios = self._empty_ratios()
-        self._fill_ratios(ratios, block, block.q[-1], block.qd[-1], qdd)
+        ratios = self._block_ratios(block, block.q[-1], block.qd[-1], qdd)
         old_p = self._p_meas
         self._p_meas = self._measured_p(block.q[-1], block.qd[-1], qdd)
         ratios["acc"] = np.abs(self._p_meas[8:]) / self.acc_max
@@ -435,11 +434,12 @@ class WaiterEnv(gym.Env):
         sdd = 0.0 if self._p_meas is None else (sd - self._p_meas[4]) / self.control_dt_s
         return np.concatenate([[s], q[3:], [sd], qd[3:], [sdd], qdd[3:]])
 
-    def _fill_ratios(self, ratios: dict, block, q, qd, qdd) -> None:
-        ratios["qd"] = np.abs(block.qd).max(axis=0) / self.qd_max_rad_s
-        ratios["tau"] = np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm
+    def _block_ratios(self, block, q, qd, qdd) -> dict:
+        """The ratios qd, tau (maxima over the block) and stick (at its end, state q, qd, qdd)."""
         f = self.model.cup_specific_forces(q, qd, qdd)
-        ratios["stick"] = np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)
+        return {"qd": np.abs(block.qd).max(axis=0) / self.qd_max_rad_s,
+                "tau": np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm,
+                "stick": np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)}
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups

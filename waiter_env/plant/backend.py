@@ -92,7 +92,8 @@ class SimBackend:
 
     def _block(self, q, qd, tau) -> StepBlock:
         saturated = np.abs(tau) >= self.plant.tau_max_nm
-        self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
+        if saturated.any():
+            self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
         return StepBlock(q, qd, tau, saturated)
 
     def state(self) -> BackendState:

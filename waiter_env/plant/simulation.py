@@ -25,6 +25,7 @@ without the chatter an explicit sign() torque has at 400 us.
 from __future__ import annotations
 
 import dataclasses
+import math
 import shutil
 import tempfile
 import weakref
@@ -455,10 +456,6 @@ class Plant:
         return (np.array([s[0] for s in states]).reshape(-1, 3),
                 np.array([s[1] for s in states]).reshape(-1, 3))
 
-    def _cup_offsets(self) -> np.ndarray:
-        """The slide joints' positions (n_cups, 3): the cups' offsets in E."""
-        return np.array([s[0] for s in self._cup_joint_states()]).reshape(-1, 3)
-
     def _cup_joint_states(self) -> tuple:
         if self.cups.count == 0:
             return ()
@@ -488,12 +485,15 @@ class Plant:
     def cup_readouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """From one read of the cups' joints: positions in E (n_cups, 3) m, slip since reset in the
         tray's plane (n_cups,) m and fallen flags (n_cups,) bool."""
-        offset = self._cup_offsets()
-        pos = self.cups.start_E + offset
-        fell = (pos[:, 2] < 0.0) | (np.abs(offset[:, 2]) > self.scenario.cups.height_m)
+        flat = [s[0] for s in self._cup_joint_states()]  # x, y, z of each cup in turn
+        pos = self.cups.start_E + np.array(flat).reshape(-1, 3)
+        # a few cups: Python's floats cost less than numpy's calls, and round alike
+        x, y, z, h = flat[0::3], flat[1::3], flat[2::3], self.scenario.cups.height_m
+        slip = np.array([math.sqrt(a * a + b * b) for a, b in zip(x, y)])  # the in-plane norm
+        fell = np.array([top < 0.0 or abs(dz) > h for top, dz in zip(pos[:, 2].tolist(), z)], bool)
         if self.cup_rotation:
             fell |= self.cup_tilt_rad() > np.pi / 4  # tipped over
-        return pos, np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2), fell  # the in-plane norm
+        return pos, slip, fell
 
     def render(self, width: int = 480, height: int = 360, camera: Camera | None = None, *,
                target=None, distance: float | None = None, depth: bool = False):

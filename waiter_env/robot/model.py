@@ -246,8 +246,7 @@ def stick_ratios(forces: np.ndarray, mu: float) -> np.ndarray:
     its ratio is <= 1 (eq. 18)."""
     ft = np.hypot(forces[..., 0], forces[..., 1])
     fz = forces[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(fz > 0, ft / (mu * np.maximum(fz, 1e-300)), np.inf)
+    return np.divide(ft, mu * fz, out=np.full(ft.shape, np.inf), where=fz > 0)
 
 def arm_geometry(model: pin.Model) -> ArmGeometry:
     """Read d1, a2, d4 from the joint placements, checking the arm is wrist-partitioned as assumed."""
