@@ -136,6 +136,7 @@ class CascadedPD:
         self._kp, self._kv, self._ki = gains.kp_pos_1_s, gains.kv_nm_s_rad, gains.ki_vel_nm_rad
         self._lim = gains.integral_limit_nm
         self._use_integral = bool(np.any(self._ki > 0))
+        self._k_q = self._kv * self._kp  # block_law's position gain
         self.integral_nm = np.zeros_like(self._kp)
 
     def reset(self) -> None:
@@ -154,7 +155,7 @@ class CascadedPD:
         the loop has an integral (then call ``torque`` step by step)."""
         if self._use_integral:
             return None
-        return tau_ff + self._kv * (qd_ref + self._kp * q_ref), self._kv * self._kp, self._kv
+        return tau_ff + self._kv * (qd_ref + self._kp * q_ref), self._k_q, self._kv
 
 
 class FeedForward:

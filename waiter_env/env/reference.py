@@ -84,27 +84,28 @@ class BlockReference:
         self.model, self.path, self.h_s = model, path, float(h_s)
         self._basis = np.stack(hermite_matrices(t_s, h_s))  # (3, k, 6)
         self._scale = np.array([1.0, h_s, h_s**2, 1.0, h_s, h_s**2])[:, None]
-        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._cache: tuple[list[float], np.ndarray] | None = None  # the last point (x as floats) and its IK
         self._path = PathPieces(path)
 
     def arm_point(self, x: np.ndarray) -> np.ndarray:
         """(3, 3): rows q123 rad, qd123 rad/s, qdd123 rad/s^2 for one chain state x (12,)."""
-        if self._cache is not None and (self._cache[0] == x).all():
+        key = x.tolist()  # a step starts where the last one ended: equal floats, the same IK
+        if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
-        r, rd, rdd = self._path.kinematics(float(x[0]), float(x[4]), float(x[8]))
+        r, rd, rdd = self._path.kinematics(key[0], key[4], key[8])
         geom, cfg = self.model.geometry, self.model.ik_config
         if abs(elbow_cosine(geom, r, MATH_OPS)) > 1.0 or math.hypot(r[0], r[1]) < 1e-9:
             raise path_out_of_reach(float(x[0]), r)
         q = ik_position(geom, r, cfg, MATH_OPS)
         qd = ik_velocity(geom, q, r, rd, cfg, MATH_OPS)
         out = np.array([q, qd, ik_acceleration(geom, q, qd, r, rd, rdd, cfg, MATH_OPS)])
-        self._cache = (x.copy(), out)
+        self._cache = (key, out)
         return out
 
     def joints(self, xs: np.ndarray, x_end: np.ndarray):
         """q, qd, qdd (k, 6) at the samples xs (k, 12) of a step that ends in x_end (12,)."""
-        s = xs[:, 0]
-        if s.min() < 0.0 or s.max() > 1.0 or not 0.0 <= x_end[0] <= 1.0:
+        s = xs[:, 0].tolist()
+        if min(s) < 0.0 or max(s) > 1.0 or not 0.0 <= x_end[0] <= 1.0:
             return joint_trajectory(self.model, self.path, _at_path_ends(xs))
         start = self.arm_point(xs[0])
         end = self.arm_point(x_end)

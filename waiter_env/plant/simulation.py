@@ -381,9 +381,10 @@ class Plant:
         robot, joints, cid, torque_mode = self.robot_id, self.joints, self._cid, pb.TORQUE_CONTROL
         set_motors, step, read = pb.setJointMotorControlArray, pb.stepSimulation, pb.getJointStates
         tau_max, viscous = self.tau_max_nm.tolist(), self.friction.viscous_nm_s_rad.tolist()
-        k_q, k_qd = (np.broadcast_to(k, (6,)).tolist() for k in (k_q, k_qd))
+        k_q, k_qd = _per_joint(k_q), _per_joint(k_qd)
         q, qd = self._q.tolist(), self._qd.tolist()
-        out_q, out_qd, out_tau = [], [], []
+        out_q, out_qd, out_tau = [], [], []  # flat, six per step: numpy reads a flat list faster
+        t_s, dt_s = self.t_s, self.dt_s
         for row in np.asarray(offset_nm, float).tolist():
             tau, net = [], []
             for o, a, x, b, v, m, c in zip(row, k_q, q, k_qd, qd, tau_max, viscous):
@@ -393,15 +394,16 @@ class Plant:
                 net.append(t - c * v)
             set_motors(robot, joints, torque_mode, forces=net, physicsClientId=cid)
             step(cid)  # positional: keyword parsing costs a tenth of the read
-            self.t_s += self.dt_s
+            t_s += dt_s
             states = read(robot, joints, cid)
             q, qd = [s[0] for s in states], [s[1] for s in states]
-            out_q.append(q)
-            out_qd.append(qd)
-            out_tau.append(tau)
-        self.steps += len(out_q)
+            out_q += q
+            out_qd += qd
+            out_tau += tau
+        self.t_s = t_s
+        self.steps += len(out_q) // 6
         if out_q:
-            self._q, self._qd, self.tau_applied_nm = np.array(q), np.array(qd), np.array(out_tau[-1])
+            self._q, self._qd, self.tau_applied_nm = np.array(q), np.array(qd), np.array(tau)
         return np.array(out_q).reshape(-1, 6), np.array(out_qd).reshape(-1, 6), np.array(out_tau).reshape(-1, 6)
 
     # --- readouts -----------------------------------------------------------------------------
@@ -532,6 +534,12 @@ class Plant:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _per_joint(k) -> list[float]:
+    """A gain as six Python floats: one per joint, or one for all."""
+    k = np.asarray(k, float)
+    return k.tolist() if k.shape == (6,) else np.broadcast_to(k, (6,)).tolist()
 
 
 def default_start(scenario: Scenario) -> np.ndarray:
