@@ -82,13 +82,10 @@ class SimBackend:
         return self._block(out_q, out_qd, out_tau)
 
     def apply_torque(self, tau, n_steps: int) -> StepBlock:
-        """Hold tau (6,) N m for n_steps inner steps, without feedback."""
-        out_q, out_qd = np.empty((n_steps, 6)), np.empty((n_steps, 6))
-        plant = self.plant
-        for i in range(n_steps):
-            plant.step(tau)
-            out_q[i], out_qd[i] = plant._q, plant._qd
-        return self._block(out_q, out_qd, np.broadcast_to(plant.tau_applied_nm, (n_steps, 6)).copy())
+        """Hold tau (6,) N m for n_steps inner steps, without feedback (the feedback block with
+        zero gains: the torques ``Plant.step`` would apply, step by step)."""
+        offset = np.broadcast_to(np.asarray(tau, float), (n_steps, 6))
+        return self._block(*self.plant.step_feedback(offset, 0.0, 0.0))
 
     def _block(self, q, qd, tau) -> StepBlock:
         saturated = np.abs(tau) >= self.plant.tau_max_nm
