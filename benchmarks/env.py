@@ -126,7 +126,7 @@ def floor_step(env: WaiterEnv, floor: Plant, x_end, q, qd, qdd) -> None:
 def record_plant_blocks(env: WaiterEnv) -> list[tuple[np.ndarray, np.ndarray]]:
     """Make the env's backend keep, per block, each plant step's applied torque and the joint
     velocities before it, (k, 6) each (the list fills as it steps). Read from the blocks it returns:
-    the jerk mode steps the plant through ``Plant.step_feedback``, not ``Plant.step``; replaying
+    both modes step the plant through ``Plant.step_feedback``, not ``Plant.step``; replaying
     the saturated torque through ``Plant.step`` saturates it again to the same value."""
     backend, blocks = env.backend, []
 
