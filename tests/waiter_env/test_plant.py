@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from waiter_env.errors import BackendError
+from waiter_env.plant.backend import SimBackend
 from waiter_env.plant.simulation import MeasurementNoise, Plant, PlantConfig, _matrix_from_quat, default_start
 from support import hold_torque, tilted_pose
 
@@ -207,6 +208,28 @@ def test_the_feedback_block_steps_exactly_as_step_does_saturation_included(scena
         assert (plant.t_s, plant.steps) == (loop.t_s, loop.steps) and np.array_equal(plant.q, loop.q)
         assert 0 < np.count_nonzero((np.abs(tau) >= plant.tau_max_nm).any(axis=1)) < len(tau)
         assert np.abs(q[-1] - q0).max() > 1e-3
+
+
+def test_the_held_torque_block_steps_exactly_as_step_does(scenario, model, rng):
+    """The torque mode's block (``SimBackend.apply_torque``: the feedback block with zero gains)
+    moves the arm, the cups and the clock bit-identically to ``Plant.step`` holding each torque,
+    and saturates where it does."""
+    g = model.gravity_torque(default_start(scenario))
+    torques = loud_torques(g, rng, 16, amp_nm=900.0)  # loud: some joints saturate
+    with SimBackend(scenario) as backend, Plant(scenario) as loop:
+        for tau in torques:
+            block = backend.apply_torque(tau, 25)
+            rows = []
+            for _ in range(25):
+                loop.step(tau)
+                rows.append((loop._q, loop._qd, loop.tau_applied_nm))
+            for i, got in enumerate((block.q, block.qd, block.tau_nm)):
+                assert np.array_equal(got, np.array([r[i] for r in rows]))
+        plant = backend.plant
+        assert np.array_equal(plant.cup_positions_E(), loop.cup_positions_E())
+        assert (plant.t_s, plant.steps) == (loop.t_s, loop.steps)
+        assert 0 < backend.saturated_steps < 16 * 25
+        assert np.abs(plant.q - default_start(scenario)).max() > 1e-3
 
 
 def test_torques_saturate_at_table_3(scenario):
