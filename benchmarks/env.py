@@ -71,9 +71,9 @@ def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: 
         start = time.perf_counter()
         *_, term, _, _ = env.step(a)
         t_env.append(time.perf_counter() - start)
-        torques = [tau for block_tau, _ in blocks for tau in block_tau]
-        nets = [(tau - viscous * qd).tolist() for block_tau, qd_before in blocks
-                for tau, qd in zip(block_tau, qd_before)]
+        torques = [tau for block_tau, _, _ in blocks for tau in block_tau]
+        nets = [(tau - viscous * qd).tolist() for block_tau, qd_start, block_qd in blocks
+                for tau, qd in zip(block_tau, np.vstack([qd_start, block_qd[:-1]]))]
         if floor_plant is not None:
             start = time.perf_counter()
             floor_step(env, floor_plant, *references.pop())
@@ -123,18 +123,19 @@ def floor_step(env: WaiterEnv, floor: Plant, x_end, q, qd, qdd) -> None:
     floor.cup_readouts()
 
 
-def record_plant_blocks(env: WaiterEnv) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Make the env's backend keep, per block, each plant step's applied torque and the joint
-    velocities before it, (k, 6) each (the list fills as it steps). Read from the blocks it returns:
-    both modes step the plant through ``Plant.step_feedback``, not ``Plant.step``; replaying
-    the saturated torque through ``Plant.step`` saturates it again to the same value."""
+def record_plant_blocks(env: WaiterEnv) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Make the env's backend keep, per block, each plant step's applied torque (k, 6), the joint
+    velocities (6,) at the block's start and after each step (k, 6) (the list fills as it steps;
+    nothing is computed inside the env's timed step). Read from the blocks it returns: both modes
+    step the plant through ``Plant.step_feedback``, not ``Plant.step``; replaying the saturated
+    torque through ``Plant.step`` saturates it again to the same value."""
     backend, blocks = env.backend, []
 
     def recording(method):
         def run(*args):
             qd_start = backend.plant._qd  # replaced, never written in place, by every plant step
             block = method(*args)
-            blocks.append((block.tau_nm, np.vstack([qd_start, block.qd[:-1]])))
+            blocks.append((block.tau_nm, qd_start, block.qd))
             return block
         return run
 
