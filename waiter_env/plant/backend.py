@@ -83,8 +83,8 @@ class SimBackend:
 
     def apply_torque(self, tau, n_steps: int) -> StepBlock:
         """Hold tau (6,) N m for n_steps inner steps, without feedback: the feedback block with
-        zero gains, the torques ``Plant.step`` would apply step by step (a torque of -0.0 goes
-        to PyBullet as +0.0)."""
+        zero gains, the torques ``Plant.step`` would apply step by step (a torque of -0.0 may
+        reach PyBullet as +0.0)."""
         offset = np.broadcast_to(np.asarray(tau, float), (n_steps, 6))
         return self._block(*self.plant.step_feedback(offset, 0.0, 0.0))
 
