@@ -240,13 +240,13 @@ class RobotModel:
         return np.array([acceleration(model, data, f, pin.LOCAL).linear for f in self.cup_frames]) - g_E
 
 
-
 def stick_ratios(forces: np.ndarray, mu: float) -> np.ndarray:
     """|f_t| / (mu f_z) of specific forces (..., 3) in E, inf where f_z <= 0: a cup sticks while
     its ratio is <= 1 (eq. 18)."""
     ft = np.hypot(forces[..., 0], forces[..., 1])
     fz = forces[..., 2]
     return np.divide(ft, mu * fz, out=np.full(ft.shape, np.inf), where=fz > 0)
+
 
 def arm_geometry(model: pin.Model) -> ArmGeometry:
     """Read d1, a2, d4 from the joint placements, checking the arm is wrist-partitioned as assumed."""
