@@ -250,6 +250,31 @@ def test_ctrl_c_during_plan_is_one_line_and_leaves_nothing(tmp_path):
     assert not any(".part" in name or name == "plan.npz" for name in leftovers), leftovers
 
 
+def test_a_ctrl_c_that_casadi_swallows_while_the_ocp_is_built_still_interrupts(monkeypatch):
+    """CasADi's ``vertcat`` wraps a test in a bare ``except: pass``: a Ctrl-C whose KeyboardInterrupt
+    is raised there was lost and ``waiter plan`` ran to the end (exit 0, a plan written). The
+    build notes the signal, so the KeyboardInterrupt still ends it."""
+    import casadi as ca
+
+    from planners.ocp import WaiterOcp
+
+    original, rang = ca.vertcat, []
+
+    def vertcat_swallowing_a_ctrl_c(*args):
+        if not rang:
+            rang.append(True)
+            try:  # as casadi.vertcat does
+                signal.raise_signal(signal.SIGINT)
+            except:  # noqa: E722
+                pass
+        return original(*args)
+
+    monkeypatch.setattr(ca, "vertcat", vertcat_swallowing_a_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        WaiterOcp(load_scenario(), options=OcpOptions(progress=False, compile=False))
+    assert rang and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_ctrl_c_while_importing_is_one_line(tmp_path):
     """SIGINT once numpy is imported (-X importtime reports each import): the packages load inside main."""
     proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "waiter_cli", "scenario"],

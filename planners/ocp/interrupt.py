@@ -3,8 +3,10 @@
 CasADi catches the KeyboardInterrupt that Python raises inside IPOPT's callbacks, writes a
 ``WARNING("KeyboardInterruptException")`` line to ``sys.stderr`` and returns the status
 ``NonIpopt_Exception_Thrown`` (or raises a RuntimeError), so the caller would report a failed
-solve. ``interruptible()`` notes the signal and raises KeyboardInterrupt after the solve instead;
-what CasADi wrote meanwhile is passed on unless the solve was interrupted.
+solve. CasADi's Python functions ``vertcat``, ``horzcat`` and the like wrap a test in a bare
+``except: pass``, so a KeyboardInterrupt raised there while an OCP is built is lost, and the plan
+ran on. ``interruptible()`` notes the signal and raises KeyboardInterrupt after the block instead;
+what CasADi wrote meanwhile is passed on unless the block was interrupted.
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from typing import Iterator
 
 @contextlib.contextmanager
 def interruptible() -> Iterator[None]:
-    """Around a CasADi solver call. A no-op outside the main thread or under a custom SIGINT handler."""
+    """Around CasADi work (a build, a solve). A no-op outside the main thread or under a custom
+    SIGINT handler (an outer ``interruptible`` notes the signal then)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield

@@ -138,6 +138,11 @@ class WaiterOcp:
                  transcriptions: TranscriptionCache | None = None, cones=None, ff_model: RobotModel | None = None):
 
         t0 = time.perf_counter()
+        with interruptible():  # CasADi's vertcat & co. swallow a KeyboardInterrupt (a bare except)
+            self._build(scenario, model, options, transcriptions, cones, ff_model)
+        self.build_s = time.perf_counter() - t0
+
+    def _build(self, scenario, model, options, transcriptions, cones, ff_model) -> None:
         self.scenario = scenario
         self.model = model or scenario.robot_model()
         self.options = options or OcpOptions()
@@ -170,7 +175,6 @@ class WaiterOcp:
         self.funnel_nodes = 0  # with a start_state: its rows' excess over their limits fades out over these nodes
         self.tighten = self._no_tightening()
         self.last = None
-        self.build_s = time.perf_counter() - t0
 
     # --- symbolic pieces --------------------------------------------------------------------
     def _node_motion(self, x):
@@ -386,7 +390,8 @@ class WaiterOcp:
         """Run IPOPT (cold unless lam = (lam_x, lam_g) is given); keeps the solution in ``last``."""
         mu = self.scenario.cups.mu if mu is None else mu
         warm = lam is not None
-        solver, progress = self._solver(warm, self._wall_budget_s())
+        with interruptible():  # building the solver calls CasADi, too
+            solver, progress = self._solver(warm, self._wall_budget_s())
         lbw, ubw, lbg, ubg, p = self.bounds(mu)
         args = {"x0": np.clip(w0, lbw, ubw), "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg, "p": p}
         if warm:
