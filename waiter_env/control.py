@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import WaiterError
+from .robot.batch import BatchRnea
 from .robot.model import RobotModel
 
 # A position loop of 150 1/s inside a velocity loop of 600 rad/s (95 Hz), which a servo drive with a
@@ -167,11 +168,16 @@ class FeedForward:
 
     def __init__(self, model: RobotModel | None):
         self.model = model
+        self._batch = BatchRnea(model.model) if model is not None else None
 
     def torque(self, q, qd, qdd) -> np.ndarray:
         """(k, 6) N m for desired (k, 6) q rad, qd rad/s, qdd rad/s^2."""
         if self.model is None:
             return np.zeros(np.shape(np.atleast_2d(q)))
+        q = np.asarray(q, float)
+        if q.ndim == 2 and len(q) and self._batch.available:  # the loop's torques in one call
+            qd = np.asarray(qd, float)
+            return self._batch(q, qd, np.asarray(qdd, float)) + self.model.friction.torque(qd)
         return np.atleast_2d(self.model.inverse_dynamics(q, qd, qdd))
 
 

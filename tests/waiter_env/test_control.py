@@ -6,6 +6,7 @@ import pytest
 from waiter_env.control import (DEFAULT_BANDWIDTH_RAD_S, CascadedPD, CascadedPDGains, ControlError, FeedForward,
                                 default_gains, feedforward_model, with_cup_payload)
 from waiter_env.plant.simulation import default_start
+from waiter_env.robot.batch import _openmp_settings
 
 
 def test_feedforward_is_the_regressor_times_the_parameters(model, rng):
@@ -16,6 +17,27 @@ def test_feedforward_is_the_regressor_times_the_parameters(model, rng):
     expected = np.array([model.regressor(*k) @ pi for k in zip(q, qd, qdd)])
     assert np.allclose(ff.torque(q, qd, qdd), expected, atol=1e-9)
     assert np.array_equal(FeedForward(None).torque(q, qd, qdd), np.zeros((5, 6)))
+
+
+def test_the_batched_feedforward_is_the_per_sample_rnea_bit_for_bit(model, rng):
+    """FeedForward's one-call batch (rneaInParallel) gives the loop's torques exactly, for blocks
+    of the env's size and others, and leaves the thread's OpenMP settings, which torch shares, as
+    they were: pinocchio sets them to one thread and no dynamic adjustment."""
+    torch = pytest.importorskip("torch")
+    ff = FeedForward(model)
+    assert ff._batch.available
+    *_, get_dynamic, set_dynamic = _openmp_settings()
+    threads, dynamic = torch.get_num_threads(), get_dynamic()
+    torch.set_num_threads(2)
+    set_dynamic(1)
+    try:
+        for k in (1, 2, 25, 101):
+            q, qd, qdd = rng.normal(0.0, 2.0, (3, k, 6))
+            assert np.array_equal(ff.torque(q, qd, qdd), model.inverse_dynamics(q, qd, qdd))
+            assert torch.get_num_threads() == 2 and get_dynamic() == 1
+    finally:
+        torch.set_num_threads(threads)
+        set_dynamic(dynamic)
 
 
 def test_cup_payload_adds_the_cups_weight_through_their_jacobians(scenario, model):
