@@ -406,8 +406,9 @@ class WaiterEnv(gym.Env):
         if outside.any():
             return ({**self._empty_ratios(), **chain},
                     f"the reference for joint {np.flatnonzero(outside)[0] % 6 + 1} leaves its limits")
-        block = self.backend.track(q, qd, self.feedforward.torque(q, qd, qdd))
-        return {**self._block_ratios(block, q[-1], qd[-1], qdd[-1]), **chain}, None
+        tau_ff = self.feedforward.torque(q, qd, qdd)
+        stick = self._stick_ratios(q[-1], qd[-1], qdd[-1])  # from the reference: before the plant runs
+        return {**self._peak_ratios(self.backend.track(q, qd, tau_ff)), "stick": stick, **chain}, None
 
     def _step_torque(self, a: np.ndarray):
         tau = a * self.tau_max_nm
@@ -415,7 +416,7 @@ class WaiterEnv(gym.Env):
             tau = tau + self.model.gravity_torque(self._state.q)
         block = self.backend.apply_torque(tau, self.n_inner)
         qdd = (block.qd[-1] - (block.qd[-2] if len(block.qd) > 1 else self._state.qd)) / self.dt_s
-        ratios = self._block_ratios(block, block.q[-1], block.qd[-1], qdd)
+        ratios = {**self._peak_ratios(block), "stick": self._stick_ratios(block.q[-1], block.qd[-1], qdd)}
         old_p = self._p_meas
         self._p_meas = self._measured_p(block.q[-1], block.qd[-1], qdd)
         ratios["acc"] = np.abs(self._p_meas[8:]) / self.acc_max
@@ -434,12 +435,15 @@ class WaiterEnv(gym.Env):
         sdd = 0.0 if self._p_meas is None else (sd - self._p_meas[4]) / self.control_dt_s
         return np.concatenate([[s], q[3:], [sd], qd[3:], [sdd], qdd[3:]])
 
-    def _block_ratios(self, block, q, qd, qdd) -> dict:
-        """The ratios qd, tau (maxima over the block) and stick (at its end, state q, qd, qdd)."""
-        f = self.model.cup_specific_forces(q, qd, qdd)
+    def _peak_ratios(self, block) -> dict:
+        """The ratios qd and tau: their maxima over the block."""
         return {"qd": np.abs(block.qd).max(axis=0) / self.qd_max_rad_s,
-                "tau": np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm,
-                "stick": np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)}
+                "tau": np.abs(block.tau_nm).max(axis=0) / self.tau_max_nm}
+
+    def _stick_ratios(self, q, qd, qdd) -> np.ndarray:
+        """The cups' stick ratios in the state q, qd, qdd (6,) (the block's end)."""
+        f = self.model.cup_specific_forces(q, qd, qdd)
+        return np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups
