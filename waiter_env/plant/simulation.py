@@ -396,7 +396,7 @@ class Plant:
             step(cid)  # positional: keyword parsing costs a tenth of the read
             t_s += dt_s
             states = read(robot, joints, cid)
-            q, qd = [s[0] for s in states], [s[1] for s in states]
+            q, qd, _, _ = zip(*states)  # (position, velocity, reaction, torque) per joint
             out_q += q
             out_qd += qd
             out_tau += tau

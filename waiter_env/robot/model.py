@@ -40,6 +40,7 @@ class RobotModel:
         self.urdf = urdf_path(str(urdf))
         self.model = pin.buildModelFromUrdf(str(self.urdf))
         self.model.gravity.linear = np.array([0.0, 0.0, -gravity_m_s2])
+        self._gravity_I = self.model.gravity.linear.copy()  # read once: each read goes through pinocchio's bindings
         self.data = self.model.createData()
         self.friction = friction if friction is not None else JointFriction.zero(N_JOINTS)
         self.ik_config = ik_config
@@ -235,7 +236,7 @@ class RobotModel:
             return np.zeros((0, 3))
         # every cup frame is the tray's rotation moved to a point: one gravity in E serves them all
         R_IE = pin.updateFramePlacement(self.model, self.data, self.cup_frames[0]).rotation
-        g_E = R_IE.T @ self.model.gravity.linear
+        g_E = R_IE.T @ self._gravity_I
         acceleration, model, data = pin.getFrameClassicalAcceleration, self.model, self.data
         return np.array([acceleration(model, data, f, pin.LOCAL).linear for f in self.cup_frames]) - g_E
 
