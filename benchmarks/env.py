@@ -8,12 +8,16 @@ solver stops early on a still arm, so a held arm would be a cheaper baseline tha
 the torque mode's overhead, and both against raw ``stepSimulation`` calls (as benchmarks/plant.py)
 on a plant of their own, with the same net torques. Each replaying plant is checked to move as
 the env's does, bit for bit (``*_steps_replayed_otherwise``, 0; else the run fails).
-``overhead_floor_jerk``: what no rewrite of the env's Python can go below, against the same bare
-steps. It is the step's work that physics and the control law need, on a third plant from the same
-start, so with the same motion: the wrist IK at the step's end, the 25 feed-forward torques
-(``pin.rnea``), the 25 plant steps under the feedback law (``Plant.step_feedback``), the cup
-forces at the step's end and the cups' read. The reference's interpolation, the ratios, reward,
-observation and info are left out. The gap between the two overheads is the env's own Python.
+``overhead_floor_jerk``: what no rewrite of the env's Python can go below, against the bare
+steps of the same motion. It is the step's work that physics and the control law need, on a third
+plant from the same start, so with the same motion: the wrist IK at the step's end, the 25
+feed-forward torques (``pin.rnea``), the 25 plant steps under the feedback law
+(``Plant.step_feedback``), the cup forces at the step's end and the cups' read. The reference's
+interpolation, the ratios, reward, observation and info are left out. The gap between the two
+overheads is the env's own Python. The floor runs in a pass of its own after each jerk pass
+(``floor_pass``), alternating with the bare steps as the env does: stepped in the env's pass, a
+third plant evicted more of the env's caches between its steps and raised ``overhead_jerk`` by
+about 0.013 (8 alternating passes each way, every pair higher with it).
 Resets (issue 14): resets per second and the growth of the process's resident memory per 1000
 resets (after 50 warm-up resets), for the default env and the randomized one (a new world, truth
 and URDF each reset). Target: 5000 resets grow RSS by < 2 MB, i.e. < 0.4 MB per 1000.
@@ -51,21 +55,20 @@ def forward_and_back(n: int) -> np.ndarray:
 
 
 def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: np.ndarray,
-                floor: tuple[Plant, list] | None = None) -> tuple[np.ndarray, ...]:
+                references: list | None = None) -> tuple[np.ndarray, ...]:
     """Wall times per env step, and of replaying its plant steps (``blocks``, filled by
     ``record_plant_blocks``) on ``bare`` through ``Plant.step``, then on ``raw`` as raw PyBullet
     calls (the same net torques, viscous friction included), right after it: interleaving chunk by
-    chunk keeps other load on the machine from biasing the ratio. With ``floor`` (jerk mode: a
-    plant and the list ``record_references`` fills), also the floor's times (module docstring,
-    ``floor_step``). Every plant replays the env's motion bit for bit; the last array counts the
-    steps after which one did not (0 unless the premise broke)."""
-    floor_plant, references = floor if floor is not None else (None, [])
-    followers = [bare, raw] + ([floor_plant] if floor_plant else [])  # they replay the env's motion
+    chunk keeps other load on the machine from biasing the ratio. Both replay the env's motion bit
+    for bit; the fourth array counts the steps after which one did not (0 unless the premise
+    broke). With ``references`` (jerk mode: the list ``record_references`` fills), the last item
+    is the pass's steps for ``floor_pass``; else it is empty."""
     env.reset(seed=0)
-    for plant in followers:
-        plant.reset(q0=env.backend.plant.q)
+    start_q = env.backend.plant.q
+    for plant in (bare, raw):
+        plant.reset(q0=start_q)
     cid, viscous = raw.client._client, raw.friction.viscous_nm_s_rad
-    t_env, t_bare, t_raw, t_floor, parted = [], [], [], [], 0
+    t_env, t_bare, t_raw, parted, steps = [], [], [], 0, []
     for a in actions:
         blocks.clear()
         start = time.perf_counter()
@@ -74,10 +77,9 @@ def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: 
         torques = [tau for block_tau, _, _ in blocks for tau in block_tau]
         nets = [(tau - viscous * qd).tolist() for block_tau, qd_start, block_qd in blocks
                 for tau, qd in zip(block_tau, np.vstack([qd_start, block_qd[:-1]]))]
-        if floor_plant is not None:
-            start = time.perf_counter()
-            floor_step(env, floor_plant, *references.pop())
-            t_floor.append(time.perf_counter() - start)
+        if references is not None:
+            steps.append((start_q, torques, references.pop(), env.backend.plant.q))
+            start_q = None
         start = time.perf_counter()
         for tau in torques:
             bare.step(tau)
@@ -89,12 +91,35 @@ def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: 
             pb.stepSimulation(physicsClientId=cid)
         t_raw.append(time.perf_counter() - start)
         raw._read_joints()
-        parted += any(not np.array_equal(plant._q, env.backend.plant._q) for plant in followers)
+        parted += any(not np.array_equal(plant._q, env.backend.plant._q) for plant in (bare, raw))
         if term:
             env.reset()
-            for plant in followers:
-                plant.reset(q0=env.backend.plant.q)
-    return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array(t_floor), np.array([parted])
+            start_q = env.backend.plant.q
+            for plant in (bare, raw):
+                plant.reset(q0=start_q)
+    return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array([parted]), steps
+
+
+def floor_pass(env: WaiterEnv, floor: Plant, bare: Plant, steps: list) -> tuple[np.ndarray, ...]:
+    """Wall times of the floor of each of a pass's jerk-mode steps (``floor_step`` on ``floor``) and
+    of replaying the same plant steps on ``bare``, step by step as ``interleaved`` does, in a pass
+    of their own: a third plant stepping in the env's pass would evict more of the env's caches
+    between its steps and raise the figure that pass measures. Both replay the env's motion bit
+    for bit; the last array counts the steps after which one did not."""
+    t_floor, t_bare, parted = [], [], 0
+    for start_q, torques, reference, q_after in steps:
+        if start_q is not None:  # the pass's start, or the env's reset after a step that ended
+            for plant in (floor, bare):
+                plant.reset(q0=start_q)
+        start = time.perf_counter()
+        floor_step(env, floor, *reference)
+        t_floor.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for tau in torques:
+            bare.step(tau)
+        t_bare.append(time.perf_counter() - start)
+        parted += any(not np.array_equal(plant._q, q_after) for plant in (floor, bare))
+    return np.array(t_floor), np.array(t_bare), np.array([parted])
 
 
 def record_references(env: WaiterEnv) -> list:
@@ -114,7 +139,7 @@ def record_references(env: WaiterEnv) -> list:
 
 def floor_step(env: WaiterEnv, floor: Plant, x_end, q, qd, qdd) -> None:
     """The floor of one jerk-mode step (module docstring), on the plant ``floor``. The IK runs
-    afresh, and leaves the env's cache as it found it (the same point, the same result)."""
+    afresh; the env's cache keeps that point (its key is the point, so the env's results stay)."""
     env._reference._cache = None
     env._reference.arm_point(x_end)
     law = env.backend.pd.block_law(q, qd, env.feedforward.torque(q, qd, qdd))
@@ -169,6 +194,9 @@ def missed_targets(result: dict) -> list[str]:
     misses = [f"{mode} mode: a replaying plant left the env's motion after {result[key]} steps (the "
               f"baseline is not the same motion)" for mode in ("jerk", "torque")
               if result[(key := f"{mode}_steps_replayed_otherwise")]]
+    if result["floor_steps_replayed_otherwise"]:
+        misses.append(f"the floor's pass: a plant left the env's motion after "
+                      f"{result['floor_steps_replayed_otherwise']} steps")
     if result["overhead_jerk"] > 1.10:
         misses.append(f"overhead_jerk {result['overhead_jerk']} > 1.10")
     reset_ms = 1e3 / result["default_resets_per_s"]
@@ -188,27 +216,32 @@ def main() -> int:
     jerk = WaiterEnv(scenario, "jerk")
     torque = WaiterEnv(scenario, "torque", config=EnvConfig(torque_offset="gravity"))
     bare, raw, floor = Plant(scenario), Plant(scenario), Plant(scenario, PlantConfig(visual_shapes=False))
-    runs = {"jerk": (jerk, record_plant_blocks(jerk), forward_and_back(ENV_STEPS), (floor, record_references(jerk))),
+    runs = {"jerk": (jerk, record_plant_blocks(jerk), forward_and_back(ENV_STEPS), record_references(jerk)),
             "torque": (torque, record_plant_blocks(torque), np.zeros((ENV_STEPS, 6), np.float32), None)}
-    times = {mode: [] for mode in runs}
+    times, floor_times = {mode: [] for mode in runs}, []
     try:
         for _ in tqdm(range(REPEATS), desc="env benchmark"):
-            for mode, (env, blocks, actions, floor_plant) in runs.items():
-                times[mode].append(interleaved(env, blocks, bare, raw, actions, floor_plant))
+            for mode, (env, blocks, actions, references) in runs.items():
+                *figures, steps = interleaved(env, blocks, bare, raw, actions, references)
+                times[mode].append(figures)
+                if steps:
+                    floor_times.append(floor_pass(env, floor, bare, steps))
     finally:
         for closing in (jerk, torque, bare, raw, floor):
             closing.close()
     result = {}
     for mode, chunks in times.items():
-        t_env, t_bare, t_raw, t_floor, parted = (np.concatenate(a) for a in zip(*chunks))
+        t_env, t_bare, t_raw, parted = (np.concatenate(a) for a in zip(*chunks))
         result[f"{mode}_steps_replayed_otherwise"] = int(parted.sum())
         result[f"{mode}_steps_per_s"] = round(1.0 / np.median(t_env), 1)
         result[f"overhead_{mode}"] = round(float(np.median(t_env / t_bare)), 3)
         result[f"overhead_{mode}_vs_raw_pybullet"] = round(float(np.median(t_env / t_raw)), 3)
-        if len(t_floor):
-            result[f"overhead_floor_{mode}"] = round(float(np.median(t_floor / t_bare)), 3)
+        if mode == "jerk":
+            result["bare_plant_step_us"] = round(float(np.median(t_bare)) / jerk.n_inner * 1e6, 1)
+    t_floor, t_bare, parted = (np.concatenate(a) for a in zip(*floor_times))
+    result["overhead_floor_jerk"] = round(float(np.median(t_floor / t_bare)), 3)
+    result["floor_steps_replayed_otherwise"] = int(parted.sum())
     result["overhead"] = result["overhead_jerk"]
-    result["bare_plant_step_us"] = round(float(np.median(t_bare)) / jerk.n_inner * 1e6, 1)
     result.update(env_steps=ENV_STEPS * REPEATS, plant_steps_per_env_step=jerk.n_inner)
     for name, figures in resets.items():
         result.update({f"{name}_{k}": v for k, v in figures.items()})
