@@ -23,6 +23,8 @@ import pinocchio as pin
 def _openmp_settings():
     """(get_threads, set_threads, get_dynamic, set_dynamic) of the OpenMP runtime that pinocchio's
     extension calls, or None."""
+    if not hasattr(pin, "rneaInParallel"):  # a pinocchio built without OpenMP
+        return None
     try:
         # dlsym on the extension's handle searches its dependencies: the runtime it was linked to
         lib = ctypes.CDLL(sys.modules[pin.rnea.__module__].__file__)
