@@ -117,9 +117,9 @@ class HilBackend:
             if self._phase == 0:
                 rig.end_cycle()
         q, qd, tau = rig.trace.recent_steps(k)
-        saturated = np.abs(tau) >= self.plant.tau_max_nm
-        self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
-        return StepBlock(q, qd, tau, saturated)
+        block = StepBlock(q, qd, tau, self.plant.tau_max_nm)
+        self.saturated_steps += int(np.count_nonzero(block.saturated.any(axis=1)))
+        return block
 
     def _set_mode(self, mode: int) -> None:
         if mode == self._mode:

@@ -197,16 +197,17 @@ def test_the_feedback_block_steps_exactly_as_step_does_saturation_included(scena
     g = model.gravity_torque(q0)
     offset = g + k_q * q0 + 900.0 * rng.standard_normal((400, 6))  # stiff and loud: many steps saturate
     with Plant(scenario) as plant, Plant(scenario) as loop:
-        q, qd, tau = plant.step_feedback(offset, k_q, k_qd)
-        rows = []
+        q, qd, tau, cut_steps = plant.step_feedback(offset, k_q, k_qd)
+        rows, saturated = [], 0
         for row in offset:
             loop.step(row - k_q * loop._q - k_qd * loop._qd)
             rows.append((loop._q, loop._qd, loop.tau_applied_nm))
+            saturated += bool(loop.saturated.any())
         assert np.array_equal(q, np.array([r[0] for r in rows])) and np.array_equal(qd, np.array([r[1] for r in rows]))
         assert np.array_equal(tau, np.array([r[2] for r in rows]))
         assert np.array_equal(plant.cup_positions_E(), loop.cup_positions_E())
         assert (plant.t_s, plant.steps) == (loop.t_s, loop.steps) and np.array_equal(plant.q, loop.q)
-        assert 0 < np.count_nonzero((np.abs(tau) >= plant.tau_max_nm).any(axis=1)) < len(tau)
+        assert 0 < cut_steps == saturated < len(tau)
         assert np.abs(q[-1] - q0).max() > 1e-3
 
 
@@ -217,18 +218,20 @@ def test_the_held_torque_block_steps_exactly_as_step_does(scenario, model, rng):
     g = model.gravity_torque(default_start(scenario))
     torques = loud_torques(g, rng, 16, amp_nm=900.0)  # loud: some joints saturate
     with SimBackend(scenario) as backend, Plant(scenario) as loop:
+        saturated = 0
         for tau in torques:
             block = backend.apply_torque(tau, 25)
             rows = []
             for _ in range(25):
                 loop.step(tau)
                 rows.append((loop._q, loop._qd, loop.tau_applied_nm))
+                saturated += bool(loop.saturated.any())
             for i, got in enumerate((block.q, block.qd, block.tau_nm)):
                 assert np.array_equal(got, np.array([r[i] for r in rows]))
         plant = backend.plant
         assert np.array_equal(plant.cup_positions_E(), loop.cup_positions_E())
         assert (plant.t_s, plant.steps) == (loop.t_s, loop.steps)
-        assert 0 < backend.saturated_steps < 16 * 25
+        assert 0 < backend.saturated_steps == saturated < 16 * 25
         assert np.abs(plant.q - default_start(scenario)).max() > 1e-3
 
 

@@ -64,13 +64,18 @@ class StepBlock:
     Attributes:
         q, qd: (k, 6) joint positions rad, velocities rad/s.
         tau_nm: (k, 6) motor torques applied (after saturation), N m.
-        saturated: (k, 6) bool, the command was cut at tau_max.
+        tau_max_nm: (6,) the limits they were cut at, N m.
     """
 
     q: np.ndarray
     qd: np.ndarray
     tau_nm: np.ndarray
-    saturated: np.ndarray
+    tau_max_nm: np.ndarray
+
+    @property
+    def saturated(self) -> np.ndarray:
+        """(k, 6) bool: the command was cut at tau_max (the applied torque is at its limit)."""
+        return np.abs(self.tau_nm) >= self.tau_max_nm
 
 
 @dataclass(frozen=True)

@@ -79,7 +79,7 @@ class SimBackend:
             q, qd = self._measured()
             plant.step(tau_ff[i] + self.pd.torque(q_ref[i], qd_ref[i], q, qd))
             out_q[i], out_qd[i], out_tau[i] = plant._q, plant._qd, plant.tau_applied_nm
-        return self._block(out_q, out_qd, out_tau)
+        return self._block(out_q, out_qd, out_tau, None)
 
     def apply_torque(self, tau, n_steps: int) -> StepBlock:
         """Hold tau (6,) N m for n_steps inner steps, without feedback: the feedback block with
@@ -88,11 +88,14 @@ class SimBackend:
         offset = np.broadcast_to(np.asarray(tau, float), (n_steps, 6))
         return self._block(*self.plant.step_feedback(offset, 0.0, 0.0))
 
-    def _block(self, q, qd, tau) -> StepBlock:
-        saturated = np.abs(tau) >= self.plant.tau_max_nm
-        if saturated.any():
-            self.saturated_steps += int(np.count_nonzero(saturated.any(axis=1)))
-        return StepBlock(q, qd, tau, saturated)
+    def _block(self, q, qd, tau, cut_steps: int | None) -> StepBlock:
+        """The block, counting its steps with a saturated torque (``cut_steps``: the feedback
+        block's own count; None: count them here)."""
+        block = StepBlock(q, qd, tau, self.plant.tau_max_nm)
+        if cut_steps is None:
+            cut_steps = int(np.count_nonzero(block.saturated.any(axis=1)))
+        self.saturated_steps += cut_steps
+        return block
 
     def state(self) -> BackendState:
         plant = self.plant

@@ -377,21 +377,26 @@ class Plant:
         same order, so the motion is bit-identical to ``step(offset_nm[i] - k_q * q - k_qd * qd)``
         called step by step. The loop runs on Python floats: for six joints they cost less than
         numpy's per-call overhead, and a block of 25 spends a quarter less Python per step than
-        ``step`` does. Returns q, qd and the applied (saturated) torques after each step, (k, 6) each."""
+        ``step`` does. Returns q, qd and the applied (saturated) torques after each step, (k, 6)
+        each, and the number of steps in which a torque was cut at tau_max (``saturated``)."""
         robot, joints, cid, torque_mode = self.robot_id, self.joints, self._cid, pb.TORQUE_CONTROL
         set_motors, step, read = pb.setJointMotorControlArray, pb.stepSimulation, pb.getJointStates
         tau_max, viscous = self.tau_max_nm.tolist(), self.friction.viscous_nm_s_rad.tolist()
         k_q, k_qd = _per_joint(k_q), _per_joint(k_qd)
         q, qd = self._q.tolist(), self._qd.tolist()
         out_q, out_qd, out_tau = [], [], []  # flat, six per step: numpy reads a flat list faster
-        t_s, dt_s = self.t_s, self.dt_s
+        t_s, dt_s, cut_steps = self.t_s, self.dt_s, 0
         for row in np.asarray(offset_nm, float).tolist():
-            tau, net = [], []
+            tau, net, cut = [], [], False
             for o, a, x, b, v, m, c in zip(row, k_q, q, k_qd, qd, tau_max, viscous):
                 t = o - a * x - b * v
-                t = m if t > m else -m if t < -m else t  # step's saturation, without min/max calls
+                if t >= m:  # step's saturation without min/max calls; |t| = m counts as cut, as in saturated
+                    t, cut = m, True
+                elif t <= -m:
+                    t, cut = -m, True
                 tau.append(t)
                 net.append(t - c * v)
+            cut_steps += cut
             set_motors(robot, joints, torque_mode, forces=net, physicsClientId=cid)
             step(cid)  # positional: keyword parsing costs a tenth of the read
             t_s += dt_s
@@ -404,7 +409,8 @@ class Plant:
         self.steps += len(out_q) // 6
         if out_q:
             self._q, self._qd, self.tau_applied_nm = np.array(q), np.array(qd), np.array(tau)
-        return np.array(out_q).reshape(-1, 6), np.array(out_qd).reshape(-1, 6), np.array(out_tau).reshape(-1, 6)
+        return (np.array(out_q).reshape(-1, 6), np.array(out_qd).reshape(-1, 6), np.array(out_tau).reshape(-1, 6),
+                cut_steps)
 
     # --- readouts -----------------------------------------------------------------------------
     @property
