@@ -100,16 +100,18 @@ def interleaved(env: WaiterEnv, blocks: list, bare: Plant, raw: Plant, actions: 
     return np.array(t_env), np.array(t_bare), np.array(t_raw), np.array([parted]), steps
 
 
-def floor_pass(env: WaiterEnv, floor: Plant, bare: Plant, steps: list) -> tuple[np.ndarray, ...]:
+def floor_pass(env: WaiterEnv, floor: Plant, bare: Plant, raw: Plant, steps: list) -> tuple[np.ndarray, ...]:
     """Wall times of the floor of each of a pass's jerk-mode steps (``floor_step`` on ``floor``) and
     of replaying the same plant steps on ``bare``, step by step as ``interleaved`` does, in a pass
     of their own: a third plant stepping in the env's pass would evict more of the env's caches
-    between its steps and raise the figure that pass measures. Both replay the env's motion bit
-    for bit; the last array counts the steps after which one did not."""
+    between its steps and raise the figure that pass measures. ``raw`` replays them too (untimed,
+    through ``Plant.step``), so that as many plants step between two floor steps as between two env
+    steps. The plants replay the env's motion bit for bit; the last array counts the steps after
+    which one did not."""
     t_floor, t_bare, parted = [], [], 0
     for start_q, torques, reference, q_after in steps:
         if start_q is not None:  # the pass's start, or the env's reset after a step that ended
-            for plant in (floor, bare):
+            for plant in (floor, bare, raw):
                 plant.reset(q0=start_q)
         start = time.perf_counter()
         floor_step(env, floor, *reference)
@@ -118,7 +120,9 @@ def floor_pass(env: WaiterEnv, floor: Plant, bare: Plant, steps: list) -> tuple[
         for tau in torques:
             bare.step(tau)
         t_bare.append(time.perf_counter() - start)
-        parted += any(not np.array_equal(plant._q, q_after) for plant in (floor, bare))
+        for tau in torques:
+            raw.step(tau)
+        parted += any(not np.array_equal(plant._q, q_after) for plant in (floor, bare, raw))
     return np.array(t_floor), np.array(t_bare), np.array([parted])
 
 
@@ -225,7 +229,7 @@ def main() -> int:
                 *figures, steps = interleaved(env, blocks, bare, raw, actions, references)
                 times[mode].append(figures)
                 if steps:
-                    floor_times.append(floor_pass(env, floor, bare, steps))
+                    floor_times.append(floor_pass(env, floor, bare, raw, steps))
     finally:
         for closing in (jerk, torque, bare, raw, floor):
             closing.close()
