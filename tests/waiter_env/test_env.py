@@ -11,7 +11,7 @@ import waiter_env
 from waiter_env.env.waiter import EnvConfig, EnvError, WaiterEnv
 from waiter_env.errors import BackendError
 from waiter_env.plant.simulation import MeasurementNoise
-from waiter_env.env.protocols import Policy
+from waiter_env.env.protocols import Policy, StepBlock
 from waiter_env.trajectory import propagate
 
 
@@ -222,6 +222,17 @@ def test_bad_arguments_are_clear_errors(scenario):
             env.step(np.array([np.nan, 0, 0, 0]))
     finally:
         env.close()
+
+
+def test_a_backend_block_in_the_old_layout_is_a_clear_error(scenario):
+    """A third-party backend that still passes the (k, 6) saturated flags as StepBlock's fourth
+    field (now the torque limits, from which ``saturated`` is derived) is told so."""
+    tau = np.full((25, 6), 10.0)
+    with pytest.raises(BackendError, match=r"tau_max_nm must be the \(6,\) torque limits N m, got shape \(25, 6\)"):
+        StepBlock(tau, tau, tau, np.zeros((25, 6), bool))
+    limits = np.array(scenario.limits.tau_max_nm, float)
+    tau[3, 1] = -limits[1]
+    assert np.array_equal(np.flatnonzero(StepBlock(tau, tau, tau, limits).saturated.any(axis=1)), [3])
 
 
 @pytest.mark.skipif(bool(os.environ.get("DISPLAY")), reason="checks the headless refusal")

@@ -47,6 +47,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import BackendError
+
 BACKENDS = {"sim": "waiter_env.plant.backend:SimBackend", "hil": "hil.backend:HilBackend"}
 
 
@@ -71,6 +73,11 @@ class StepBlock:
     qd: np.ndarray
     tau_nm: np.ndarray
     tau_max_nm: np.ndarray
+
+    def __post_init__(self):
+        if np.ndim(self.tau_max_nm) != 1:  # before, the fourth field was the (k, 6) saturated flags
+            raise BackendError(f"StepBlock.tau_max_nm must be the (6,) torque limits N m, got shape "
+                               f"{np.shape(self.tau_max_nm)}")
 
     @property
     def saturated(self) -> np.ndarray:
@@ -154,7 +161,6 @@ def require_extra(extra: str, modules: tuple[str, ...], what: str = "this") -> l
 
 def backend_class(name: str) -> type:
     """The backend class registered as ``name`` (lazy import; unknown names are a WaiterError)."""
-    from ..errors import BackendError
 
     if name not in BACKENDS:
         raise BackendError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
