@@ -161,7 +161,6 @@ def require_extra(extra: str, modules: tuple[str, ...], what: str = "this") -> l
 
 def backend_class(name: str) -> type:
     """The backend class registered as ``name`` (lazy import; unknown names are a WaiterError)."""
-
     if name not in BACKENDS:
         raise BackendError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
     module_name, _, attr = BACKENDS[name].partition(":")

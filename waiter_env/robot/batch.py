@@ -1,7 +1,8 @@
 """Inverse dynamics of a batch of states in one call: pinocchio's ``rneaInParallel`` on one thread.
 
-It runs the same rnea as ``pin.rnea`` sample by sample, so the torques are bit for bit those of
-the loop (tests/waiter_env/test_control.py), without 25 calls' worth of Python per env step.
+It runs the same rnea as ``pin.rnea`` sample by sample: the torques are bit for bit those of the
+loop (tests/waiter_env/test_control.py checks it on the installed build), without 25 calls' worth
+of Python per env step.
 
 pinocchio's parallel algorithms first call its ``set_default_omp_options``: ``omp_set_num_threads``
 and ``omp_set_dynamic(0)`` on the calling thread. pinocchio and torch load the same OpenMP runtime
