@@ -8,9 +8,10 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import waiter_env
-from waiter_env.env.waiter import EnvConfig, EnvError, WaiterEnv
+from waiter_env.env.waiter import STICK_RATIO_CAP, EnvConfig, EnvError, WaiterEnv
 from waiter_env.errors import BackendError
 from waiter_env.plant.simulation import MeasurementNoise
+from waiter_env.robot.model import stick_ratios
 from waiter_env.env.protocols import Policy, StepBlock
 from waiter_env.trajectory import propagate
 
@@ -220,6 +221,28 @@ def test_bad_arguments_are_clear_errors(scenario):
         env.reset(seed=0)
         with pytest.raises(EnvError, match="action must be 4 finite numbers"):
             env.step(np.array([np.nan, 0, 0, 0]))
+    finally:
+        env.close()
+
+
+def test_the_env_stick_ratios_are_eq_18_capped_bit_for_bit(scenario, rng):
+    """The env's stick ratios (on Python floats) are ``robot.model.stick_ratios`` capped at
+    STICK_RATIO_CAP, bit for bit: for calm states, for accelerations that push the cups off
+    the tray (f_z <= 0: the cap) and for ratios between."""
+    env = WaiterEnv(scenario)
+    try:
+        coefficients = np.array(env._stick_coefficients)
+        kinds = set()
+        for scale in (0.1, 3.0, 30.0, 300.0):
+            for _ in range(50):
+                q = env.q_start + rng.normal(0.0, 0.3, 6)
+                qd, qdd = rng.normal(0.0, scale, (2, 6))
+                f = env.model.cup_specific_forces(q, qd, qdd)
+                expected = np.minimum(stick_ratios(f, coefficients), STICK_RATIO_CAP)
+                got = env._stick_ratios(q, qd, qdd)
+                assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+                kinds.update("capped" if r == STICK_RATIO_CAP else "slides" if r > 1 else "sticks" for r in got)
+        assert kinds == {"capped", "slides", "sticks"}
     finally:
         env.close()
 

@@ -67,7 +67,6 @@ from ..control import FEEDFORWARD_KINDS, CascadedPDGains, FeedForward, feedforwa
 from ..errors import UnreachableError, WaiterError
 from ..plant.backend import display_available
 from ..plant.simulation import default_start
-from ..robot.model import stick_ratios
 from ..robot.wrist_ik import wrist_position
 from ..scenario import Scenario, load_scenario
 from ..trajectory import propagate
@@ -287,7 +286,7 @@ class WaiterEnv(gym.Env):
             self.backend.set_world(known, world.truth_seed, self.scenario.cups.mass_kg * world.mass_factor,
                                    world.cup_truth())
         self.mu = float(known.cups.mu)
-        self._stick_coefficients = known.cups.contact_coefficients(self.mu)  # eq. (18) and tip-over
+        self._stick_coefficients = known.cups.contact_coefficients(self.mu).tolist()  # eq. (18) and tip-over
         self.cups_start_E = np.array(known.cups.positions_m, float)
         models = [self.model] + ([self._ff_base] if self._ff_base not in (None, self.model) else [])
         for m in models:
@@ -443,7 +442,11 @@ class WaiterEnv(gym.Env):
     def _stick_ratios(self, q, qd, qdd) -> np.ndarray:
         """The cups' stick ratios in the state q, qd, qdd (6,) (the block's end)."""
         f = self.model.cup_specific_forces(q, qd, qdd)
-        return np.minimum(stick_ratios(f, self._stick_coefficients), STICK_RATIO_CAP)
+        ratios = []  # robot.model.stick_ratios capped, on a handful of Python floats: the same divisions
+        for ft, fz, c in zip(np.hypot(f[:, 0], f[:, 1]).tolist(), f[:, 2].tolist(), self._stick_coefficients):
+            r = ft / (c * fz) if fz > 0 else math.inf
+            ratios.append(STICK_RATIO_CAP if r > STICK_RATIO_CAP else r)
+        return np.array(ratios)
 
     def _empty_ratios(self) -> dict:
         n = self.backend.n_cups
