@@ -113,6 +113,26 @@ def test_every_id_passes_the_checkers_with_a_bounded_observation_space(env_id):
         env.close()
 
 
+@pytest.mark.parametrize("env_id", ["waiter_env/Waiter-v0", "waiter_env/Waiter-torque-v0"])
+def test_a_seeded_reset_steps_alike_whatever_ran_before(env_id):
+    """Gymnasium's step determinism after a history: reset(seed) and one sampled action, twice per
+    seed, seed after seed on one env. The plant restores its saved state at a reset; before the
+    saved state held the start's contact manifolds, the last episode's cached contact points and
+    their warm-start impulses carried into the next step (torque mode, seed 9 here)."""
+    env = gym.make(env_id)
+    try:
+        for seed in range(12):
+            env.action_space.seed(seed)
+            action = env.action_space.sample()
+            first, second = [], []
+            for out in (first, second):
+                env.reset(seed=seed)
+                out.append(env.step(action)[0].copy())
+            assert np.array_equal(first[0], second[0]), f"seed {seed}"
+    finally:
+        env.close()
+
+
 def test_metadata_agree_and_follow_the_control_step(scenario):
     env = WaiterEnv(scenario)
     slow = WaiterEnv(scenario, config=EnvConfig(control_dt_s=0.02))

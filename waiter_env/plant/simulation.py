@@ -236,6 +236,7 @@ class Plant:
         self._free_cup_joints()
         self._set_joints(self.q0, np.zeros(6))
         if not self.cup_rotation:  # restoreState misses some state of the cups' spherical joints
+            c.performCollisionDetection()  # the start's contact manifolds go into the saved state (reset)
             self._loaded = (self._world_key(), c.saveState())
 
     def _world_key(self) -> tuple:
@@ -324,9 +325,14 @@ class Plant:
         measurement noise (the physics itself is deterministic).
 
         Bit-exact whatever ran before: a reset plant moves as a new one does
-        (tests/waiter_env/test_plant.py). While the world is the one loaded last (``set_world``
-        not called with another), the state saved right after loading it, before any step, is
-        restored (``restoreState``, a fraction of a millisecond) and the joints are set to q0.
+        (tests/waiter_env/test_plant.py, test_env_conventions.py). While the world is the one
+        loaded last (``set_world`` not called with another), the state saved right after loading
+        it, before any step, is restored (``restoreState``, a fraction of a millisecond) and the
+        joints are set to q0. That state holds the contact manifolds of the start (collision
+        detection runs before it is saved): restoring it replaces the cached contact points of the
+        last episode, and their warm-start impulses, which restoring a state without manifolds
+        left in place for the next step (a seeded reset then stepped otherwise after some
+        histories: Gymnasium's determinism check failed now and then in torque mode).
         Not with rotating cups: after a run, a restored plant's spherical joints move the cups
         otherwise than a new plant's. Else, and for a new world, the robot is removed from the
         world and loaded again: the body takes its contact manifolds and broadphase pairs with it,
