@@ -275,6 +275,30 @@ def test_a_ctrl_c_that_casadi_swallows_while_the_ocp_is_built_still_interrupts(m
     assert rang and signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the hook's, as Python reports it
+def test_a_ctrl_c_during_a_fork_still_interrupts():
+    """``waiter plan`` forks its checks and plots beside the solve. A Ctrl-C that lands during a
+    fork raises its KeyboardInterrupt in the fork's at-fork hooks, which only report it
+    ("Exception ignored in: <function _releaseLock>"): the plan ran to the end and exited 0 (a
+    fresh clone's run of test_ctrl_c_during_plan_is_one_line_and_leaves_nothing). The fork notes
+    the signal, so the KeyboardInterrupt still ends it."""
+    from planners.ocp.alongside import ForkedCall, can_fork
+
+    if not can_fork():
+        pytest.skip("ForkedCall forks on Linux only")
+    armed = [True]
+
+    def ring_in_the_hook():  # stays registered for the process: rings once
+        if armed:
+            armed.clear()
+            signal.raise_signal(signal.SIGINT)
+
+    os.register_at_fork(after_in_parent=ring_in_the_hook)
+    with pytest.raises(KeyboardInterrupt):
+        ForkedCall(os.getpid)
+    assert not armed and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_ctrl_c_while_importing_is_one_line(tmp_path):
     """SIGINT once numpy is imported (-X importtime reports each import): the packages load inside main."""
     proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "waiter_cli", "scenario"],

@@ -19,6 +19,8 @@ from pathlib import Path
 
 from waiter_env.errors import WaiterError
 
+from .interrupt import noting_interrupts
+
 # the figures of plots.FIGURES in two children of about equal drawing time (0.8 s each here)
 PLOT_GROUPS = (("plan_cups", "plan_path_wrist"), ("plan_velocities", "plan_torques", "plan_tilt"))
 
@@ -46,7 +48,8 @@ class ForkedCall:
             self._receive, send = multiprocessing.Pipe(duplex=False)
             self.process = multiprocessing.get_context("fork").Process(target=_child, args=(fn, args, send),
                                                                        daemon=True)
-            self.process.start()
+            with noting_interrupts():  # a Ctrl-C during the fork lands in its hooks, which only report it
+                self.process.start()
             send.close()
 
     @classmethod

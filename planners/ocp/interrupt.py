@@ -6,7 +6,9 @@ CasADi catches the KeyboardInterrupt that Python raises inside IPOPT's callbacks
 solve. CasADi's Python functions ``vertcat``, ``horzcat`` and the like wrap a test in a bare
 ``except: pass``, so a KeyboardInterrupt raised there while an OCP is built is lost, and the plan
 ran on. ``interruptible()`` notes the signal and raises KeyboardInterrupt after the block instead;
-what CasADi wrote meanwhile is passed on unless the block was interrupted.
+what CasADi wrote meanwhile is passed on unless the block was interrupted. The same holds for a
+fork (``waiter plan`` forks its checks and plots): a KeyboardInterrupt raised in the fork's
+at-fork hooks is only reported, so ``noting_interrupts()`` goes around each.
 """
 from __future__ import annotations
 
@@ -19,12 +21,14 @@ from typing import Iterator
 
 
 @contextlib.contextmanager
-def interruptible() -> Iterator[None]:
-    """Around CasADi work (a build, a solve). A no-op outside the main thread or under a custom
-    SIGINT handler (an outer ``interruptible`` notes the signal then)."""
+def noting_interrupts() -> Iterator[list | None]:
+    """Ctrl-C within the block ends it, also where Python only reports the KeyboardInterrupt it
+    raised ("Exception ignored in ...": a fork's at-fork hooks, a bare ``except``): the signal is
+    noted and KeyboardInterrupt raised after the block. Yields the list of noted signals, or None
+    (a no-op) outside the main thread or under a custom SIGINT handler (an outer block notes it)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
-        yield
+        yield None
         return
     seen = []
 
@@ -32,18 +36,31 @@ def interruptible() -> Iterator[None]:
         seen.append(signum)
         raise KeyboardInterrupt
 
-    captured = io.StringIO()
     signal.signal(signal.SIGINT, note_and_raise)
     try:
-        with contextlib.redirect_stderr(captured):
-            yield
+        yield seen
     except Exception:
         if seen:
             raise KeyboardInterrupt from None
         raise
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        if not seen:
-            sys.stderr.write(captured.getvalue())
     if seen:
         raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Around CasADi work (a build, a solve): ``noting_interrupts``, with what CasADi writes to
+    stderr held back and passed on unless the block was interrupted."""
+    with noting_interrupts() as seen:
+        if seen is None:
+            yield
+            return
+        captured = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(captured):
+                yield
+        finally:
+            if not seen:
+                sys.stderr.write(captured.getvalue())

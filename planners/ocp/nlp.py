@@ -24,6 +24,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .interrupt import noting_interrupts
+
 X_DIM, U_DIM = 12, 4
 # decision variable = physical value / scale
 X_SCALE = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 5.0, 5.0, 5.0, 10.0, 50.0, 50.0, 50.0])
@@ -277,11 +279,12 @@ def _compile(cc: str, flags: tuple[str, ...], jobs: list[tuple[Path, Path]]) -> 
     """Compile each (source, library) at once, each library written under a temporary name and
     renamed, so no process ever loads a half-written one; False if cc failed."""
     running = []
-    for source, library in jobs:
-        partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
-        running.append((partial, library, subprocess.Popen(
-            [cc, "-fPIC", "-shared", *flags, str(source), "-o", str(partial), "-lm"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
+    with noting_interrupts():  # a Ctrl-C during a fork lands in its hooks, which only report it
+        for source, library in jobs:
+            partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
+            running.append((partial, library, subprocess.Popen(
+                [cc, "-fPIC", "-shared", *flags, str(source), "-o", str(partial), "-lm"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
     ok = True
     for partial, library, job in running:
         if job.wait() == 0:
