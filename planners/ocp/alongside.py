@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 from waiter_env.errors import WaiterError
+from waiter_env.interrupts import noting_interrupts
 
-from .interrupt import noting_interrupts
 
 # the figures of plots.FIGURES in two children of about equal drawing time (0.8 s each here)
 PLOT_GROUPS = (("plan_cups", "plan_path_wrist"), ("plan_velocities", "plan_torques", "plan_tilt"))

@@ -24,7 +24,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .interrupt import noting_interrupts
+from waiter_env.interrupts import noting_interrupts
 
 X_DIM, U_DIM = 12, 4
 # decision variable = physical value / scale

@@ -11,6 +11,7 @@ import numpy as np
 
 from waiter_env.control import with_cup_payload
 from waiter_env.errors import UnreachableError
+from waiter_env.interrupts import noting_interrupts
 from waiter_env.robot.model import RobotModel
 from waiter_env.scenario import Scenario
 from waiter_env.trajectory import Trajectory, dense_grid
@@ -65,6 +66,7 @@ def _raise_unless_success(report: SolveReport, ocp: WaiterOcp) -> None:
                             f"{report.iterations} iterations (t_e = {report.t_e:.4f} s)")
 
 
+@noting_interrupts()  # a Ctrl-C that CasADi swallows or turns into another error still ends it
 def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOptions | None = None,
          on_solved: Callable[[Trajectory], None] | None = None,
          transcriptions: TranscriptionCache | None = None, robust: bool = False) -> Trajectory:
@@ -78,6 +80,7 @@ def plan(scenario: Scenario, model: RobotModel | None = None, options: OcpOption
         PlanningError: unreachable path, infeasible limits (the arm cannot be held somewhere along the
             path, ``feasibility``) or an IPOPT failure (names the status).
         PlanningTimeout: planning took longer than ``options.max_wall_s``.
+        KeyboardInterrupt: Ctrl-C, also where CasADi or SWIG swallowed it (``interrupt``).
 
     ``on_solved(trajectory)`` is called with the motion once the OCP is solved, before the
     level-tray check; its ``meta`` is filled in afterwards (``waiter plan`` draws meanwhile).
