@@ -3,11 +3,14 @@
 Each package contributes its subcommands through ``register(subparsers)`` in its ``cli``
 module. Exit codes: 0 success, 1 a failed check, 2 bad input, 130 interrupted (Ctrl-C). Errors,
 argparse's too, are one line; ``--debug`` shows the traceback. This module imports only the
-standard library: the packages load inside ``main``, so Ctrl-C while they import is one line too.
+standard library: the packages load inside ``main``, so Ctrl-C while they import is one line too,
+and a Ctrl-C that a library loses or turns into its own error still ends the command
+(``waiter_env.interrupts``).
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 import traceback
@@ -90,32 +93,52 @@ def cmd_demo(args) -> int:
     if args.logs is not None:
         print("waiter demo: warning: --logs is deprecated, use --out", file=sys.stderr)
         out = args.logs
-    _, code = run_demo(out, quick=args.quick, scenario=args.scenario, truth_seed=args.truth_seed, cli=main)
+    # a stage's Ctrl-C ends the demo, which reports it
+    stage = functools.partial(main, report_interrupt=False)
+    _, code = run_demo(out, quick=args.quick, scenario=args.scenario, truth_seed=args.truth_seed, cli=stage)
     return code
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, report_interrupt: bool = True) -> int:
+    """``waiter ARGV``: its exit code. ``report_interrupt=False`` lets a Ctrl-C reach the caller
+    as KeyboardInterrupt (``waiter demo`` runs its stages so), not as the one line and exit 130."""
     prog = "waiter"
     try:
-        args = build_parser().parse_args(argv)
-        prog = f"waiter {args.command}"
-        return _run(args, prog)
+        from waiter_env.interrupts import noting_interrupts
+
+        with noting_interrupts() as noted:  # a Ctrl-C that a library loses or turns into its own error, too
+            args = build_parser().parse_args(argv)
+            prog = f"waiter {args.command}"
+            return _run(args, prog, noted)
     except KeyboardInterrupt:  # also while the packages import
+        if not report_interrupt:
+            raise
         print(f"{prog}: interrupted; no partial output was left behind", file=sys.stderr)
+        _forget_where_the_interrupt_was_raised()
         return EXIT_INTERRUPTED
 
 
-def _run(args, prog: str) -> int:
+def _forget_where_the_interrupt_was_raised() -> None:
+    """CPython marks a KeyboardInterrupt that leaves code run by ``exec`` or ``eval`` of a string
+    (dataclasses and namedtuple build their methods so) as unhandled, even when it is caught
+    later, and ``python -m waiter_cli`` then ends by killing itself with SIGINT (exit -2) in
+    place of its exit code; every run of a string clears the mark first. It was handled: 130."""
+    exec("")
+
+
+def _run(args, prog: str, noted) -> int:
     from waiter_env.errors import WaiterError
 
     try:
         return int(args.func(args) or EXIT_OK)
-    except WaiterError as exc:
+    except (WaiterError, FileNotFoundError) as exc:
+        if noted:  # how a library reported the Ctrl-C
+            raise KeyboardInterrupt from None
+        if isinstance(exc, FileNotFoundError):
+            _error(args, prog, f"file not found: {exc.filename}")
+            return EXIT_BAD_INPUT
         _error(args, prog, str(exc))
         return getattr(exc, "exit_code", EXIT_BAD_INPUT)
-    except FileNotFoundError as exc:
-        _error(args, prog, f"file not found: {exc.filename}")
-        return EXIT_BAD_INPUT
 
 
 def _error(args, prog: str, message: str) -> None:

@@ -6,6 +6,7 @@ import re
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 
 import pytest
@@ -312,3 +313,107 @@ def test_ctrl_c_while_importing_is_one_line(tmp_path):
     _, rest = proc.communicate(timeout=60)
     lines = [ln for ln in own_lines("".join(seen) + rest) if not ln.startswith("import time:")]
     assert proc.returncode == 130 and len(lines) == 1 and "interrupted" in lines[0], lines
+
+
+def ctrl_c_as_swig_reports_it():
+    """A Ctrl-C that lands while SWIG checks a CasADi call's arguments: its KeyboardInterrupt
+    becomes the overload error (a fresh run of ``waiter plan`` interrupted during TOPP-RA's
+    baseline printed this traceback and exited 1)."""
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except KeyboardInterrupt:
+        raise NotImplementedError("Wrong number or type of arguments for function 'Function_call'.") from None
+
+
+def test_noting_blocks_nest_and_each_ends_as_interrupted():
+    """An inner block raises KeyboardInterrupt at its own end for a Ctrl-C a bare ``except``
+    swallowed; the outer one, whose caller went on, still ends as interrupted."""
+    from waiter_env.interrupts import noting_interrupts
+
+    went_on = []
+    with pytest.raises(KeyboardInterrupt):
+        with noting_interrupts() as outer:
+            with pytest.raises(KeyboardInterrupt):
+                with noting_interrupts() as inner:
+                    assert not inner
+                    try:  # as casadi.vertcat does
+                        signal.raise_signal(signal.SIGINT)
+                    except:  # noqa: E722
+                        pass
+                    went_on.append(bool(inner))
+            went_on.append(bool(outer))
+    assert went_on == [True, True] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_ctrl_c_that_a_library_turns_into_its_own_error_is_an_interrupt():
+    from waiter_env.interrupts import noting_interrupts
+
+    with pytest.raises(KeyboardInterrupt):
+        with noting_interrupts():
+            ctrl_c_as_swig_reports_it()
+    with pytest.raises(NotImplementedError):  # without a Ctrl-C the error is the error
+        with noting_interrupts():
+            raise NotImplementedError("Wrong number or type of arguments")
+
+
+def test_a_ctrl_c_inside_plan_that_ends_in_an_error_ends_plan_as_interrupted(monkeypatch):
+    """``plan`` is one block: a Ctrl-C swallowed in TOPP-RA's baseline, after which planning
+    failed, is a KeyboardInterrupt, not the failure."""
+    import planners.ocp.planning as planning
+    from planners.ocp.feasibility import HoldViolation
+    from planners.toppra_baseline import BaselineError
+
+    def baseline_swallowing_a_ctrl_c(*args, **kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except:  # noqa: E722
+            pass
+        raise BaselineError("TOPP-RA found no parameterization")
+
+    monkeypatch.setattr(planning, "plan_level_tray", baseline_swallowing_a_ctrl_c)
+    monkeypatch.setattr(planning, "holding_violation", lambda *a: HoldViolation(0.5, 2, 494.0, 477.0, 530.0, 0.9))
+    with pytest.raises(KeyboardInterrupt):
+        plan(load_scenario(), options=OcpOptions(progress=False, compile=False))
+
+
+@pytest.mark.parametrize("raise_it", ["swig", "waiter_error"])
+def test_waiter_reports_a_ctrl_c_a_library_turned_into_an_error_as_one_interrupted_line(
+        raise_it, monkeypatch, capfd, tmp_path):
+    """``waiter`` runs each command in a noting block: a Ctrl-C that came back as SWIG's overload
+    error (a traceback before) or as one of waiter's own errors (a wrong error line before) is exit
+    130 and the one "interrupted" line."""
+    import planners.ocp.cli as plan_cli
+    from planners.ocp.alongside import ChildError
+
+    def first_step(out):
+        if raise_it == "swig":
+            ctrl_c_as_swig_reports_it()
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            raise ChildError("baseline_checks in its child process ended with exit code 1") from None
+
+    monkeypatch.setattr(plan_cli, "check_output_folder", first_step)
+    code, lines = cli(capfd, "plan", "--out", str(tmp_path / "plan"))
+    assert code == 130 and lines == ["waiter plan: interrupted; no partial output was left behind"], lines
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_ctrl_c_raised_in_code_run_from_a_string_still_exits_130(tmp_path):
+    """dataclasses and namedtuple build their methods with ``exec`` of a string. A Ctrl-C that
+    landed there left CPython's mark of an unhandled Ctrl-C set, and ``python -m`` (not a script,
+    which exits at once) checks it: after the one "interrupted" line, the process killed itself
+    by SIGINT (exit -2, in 7 of 36 ``waiter plan`` runs interrupted 1.55 to 1.77 s in, strace
+    showing its own ``kill(pid, SIGINT)``)."""
+    (tmp_path / "ctrl_c_in_exec.py").write_text(textwrap.dedent("""
+        import signal, sys
+        import waiter_cli, waiter_env.cli as commands
+        def load_scenario(*args):
+            exec("signal.raise_signal(signal.SIGINT)")  # as a dataclass being built
+        commands.load_scenario = load_scenario
+        sys.exit(waiter_cli.main(["scenario"]))
+    """))
+    proc = subprocess.run([sys.executable, "-m", "ctrl_c_in_exec"], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path)
+    assert proc.returncode == 130, (proc.returncode, proc.stderr)
+    assert own_lines(proc.stderr) == ["waiter scenario: interrupted; no partial output was left behind"]

@@ -57,6 +57,25 @@ def test_interrupted_demo_leaves_nothing(tmp_path):
     assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []
 
 
+def test_ctrl_c_in_a_stage_ends_the_demo_in_one_line(tmp_path, monkeypatch, capsys):
+    """Through ``waiter``'s own main, a stage's Ctrl-C was the stage's "interrupted" line and
+    exit 130, and the demo went on with the next stage. It ends the demo now: one line, no folder."""
+    import planners.identification.cli as identify_cli
+    import planners.ocp.cli as plan_cli
+
+    planned = []
+
+    def identify_interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(identify_cli, "cmd_identify", identify_interrupted)
+    monkeypatch.setattr(plan_cli, "cmd_plan", lambda args: planned.append(args) or 0)
+    assert main(["demo", "--quick", "--out", str(tmp_path / "logs")]) == 130
+    assert planned == [] and list((tmp_path / "logs").iterdir()) == []
+    assert [ln for ln in capsys.readouterr().err.splitlines() if "interrupted" in ln] == [
+        "waiter demo: interrupted; no partial output was left behind"]
+
+
 def test_two_runs_never_share_a_folder(tmp_path):
     first = waiter_demo._new_run_dir(tmp_path)
     first.mkdir()
