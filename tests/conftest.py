@@ -1,7 +1,22 @@
+import signal
+
 import numpy as np
 import pytest
 
 from waiter_env.scenario import load_scenario
+
+
+@pytest.fixture(scope="session", autouse=True)
+def ctrl_c_reaches_the_tests():
+    """A suite started in the background (``make test &``, nohup) inherits SIGINT ignored: Python
+    then installs no handler and the commands it starts ignore SIGINT too, so the Ctrl-C tests
+    would test nothing. Python's own handler is put in place for the session."""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @pytest.fixture(scope="session")
