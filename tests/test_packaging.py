@@ -114,7 +114,9 @@ def test_demo_takes_out_and_the_deprecated_logs(monkeypatch, capsys):
     monkeypatch.setattr(waiter_demo, "run_demo", fake_run_demo)
     assert waiter_cli.main(["demo", "--quick", "--out", "a"]) == 0
     assert waiter_cli.main(["demo", "--logs", "b"]) == 0
-    assert seen == [("a", True, waiter_cli.main), ("b", False, waiter_cli.main)]
+    assert [(out, quick) for out, quick, _ in seen] == [("a", True), ("b", False)]
+    for _, _, cli in seen:  # the stages run through main, a stage's Ctrl-C ending the demo
+        assert cli.func is waiter_cli.main and cli.keywords == {"report_interrupt": False}
     assert "--logs is deprecated, use --out" in capsys.readouterr().err
 
 
