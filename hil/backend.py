@@ -118,7 +118,7 @@ class HilBackend:
                 rig.end_cycle()
         q, qd, tau = rig.trace.recent_steps(k)
         block = StepBlock(q, qd, tau, self.plant.tau_max_nm)
-        self.saturated_steps += int(np.count_nonzero(block.saturated.any(axis=1)))
+        self.saturated_steps += block.saturated_steps
         return block
 
     def _set_mode(self, mode: int) -> None:

@@ -255,7 +255,8 @@ def test_a_backend_block_in_the_old_layout_is_a_clear_error(scenario):
         StepBlock(tau, tau, tau, np.zeros((25, 6), bool))
     limits = np.array(scenario.limits.tau_max_nm, float)
     tau[3, 1] = -limits[1]
-    assert np.array_equal(np.flatnonzero(StepBlock(tau, tau, tau, limits).saturated.any(axis=1)), [3])
+    block = StepBlock(tau, tau, tau, limits)
+    assert np.array_equal(np.flatnonzero(block.saturated.any(axis=1)), [3]) and block.saturated_steps == 1
 
 
 @pytest.mark.skipif(bool(os.environ.get("DISPLAY")), reason="checks the headless refusal")

@@ -84,6 +84,11 @@ class StepBlock:
         """(k, 6) bool: the command was cut at tau_max (the applied torque is at its limit)."""
         return np.abs(self.tau_nm) >= self.tau_max_nm
 
+    @property
+    def saturated_steps(self) -> int:
+        """The block's steps in which any joint's command was cut."""
+        return int(np.count_nonzero(self.saturated.any(axis=1)))
+
 
 @dataclass(frozen=True)
 class BackendState:

@@ -92,9 +92,7 @@ class SimBackend:
         """The block, counting its steps with a saturated torque (``cut_steps``: the feedback
         block's own count; None: count them here)."""
         block = StepBlock(q, qd, tau, self.plant.tau_max_nm)
-        if cut_steps is None:
-            cut_steps = int(np.count_nonzero(block.saturated.any(axis=1)))
-        self.saturated_steps += cut_steps
+        self.saturated_steps += block.saturated_steps if cut_steps is None else cut_steps
         return block
 
     def state(self) -> BackendState:
